@@ -1,0 +1,69 @@
+"""The Dr.Jit backend the kernels run on, and its array types.
+
+drjit_kernels does not import Mitsuba. It uses the AD array types of the active
+backend (``drjit.llvm.ad`` or ``drjit.cuda.ad``) so that rays and hits mix freely
+with Mitsuba's ``mi.Float`` & co. ``plugin`` selects the backend from the Mitsuba
+variant; standalone use picks LLVM unless told otherwise.
+"""
+
+from __future__ import annotations
+
+import types
+
+import drjit as dr
+import numpy as np
+
+BACKENDS = ("llvm", "cuda")
+
+_active = None
+
+
+def set_backend(name: str, ad: bool = True) -> types.SimpleNamespace:
+    """Select 'llvm' or 'cuda' (AD or plain array types) and return its type namespace."""
+    global _active
+    if name not in BACKENDS:
+        raise ValueError(f"backend {name!r} is not one of {', '.join(BACKENDS)}")
+    if _active is None or _active.name != name or _active.ad != ad:
+        mod = dr.cuda if name == "cuda" else dr.llvm
+        mod = mod.ad if ad else mod
+        _active = types.SimpleNamespace(
+            name=name, ad=ad,
+            Float=mod.Float, UInt32=mod.UInt32, Int32=mod.Int32, Bool=mod.Bool,
+            Array2f=mod.Array2f, Array3f=mod.Array3f, Array4f=mod.Array4f,
+            Array4i=mod.Array4i, Array4u=mod.Array4u, Array3u=mod.Array3u,
+            Texture2f=getattr(mod, "Texture2f", None),
+            TensorXf=mod.TensorXf,
+        )
+    return _active
+
+
+def backend() -> types.SimpleNamespace:
+    """The active backend's types (LLVM if none was chosen)."""
+    return _active if _active is not None else set_backend("llvm")
+
+
+def backend_of(x) -> str:
+    """'cuda' or 'llvm': the backend a Dr.Jit array lives on."""
+    return "cuda" if dr.backend_v(x) == dr.JitBackend.CUDA else "llvm"
+
+
+def aligned(a: np.ndarray, alignment: int = 64) -> np.ndarray:
+    """A C-contiguous copy of ``a`` whose data starts on an ``alignment``-byte boundary.
+
+    Dr.Jit uses numpy memory in place on LLVM; numpy's default 16-byte alignment
+    turns every packet gather (``dr.gather(Array4f, ...)``) into scalar gathers.
+    """
+    a = np.ascontiguousarray(a)
+    raw = np.empty(a.nbytes + alignment, dtype=np.uint8)
+    offset = (-raw.ctypes.data) % alignment
+    out = raw[offset:offset + a.nbytes].view(a.dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
+def upload(a: np.ndarray, dtype):
+    """A flat numpy array as a Dr.Jit array of ``dtype`` (Float/UInt32/...), 64-byte aligned."""
+    flat = aligned(np.ascontiguousarray(a).reshape(-1))
+    out = dtype(flat)
+    dr.eval(out)
+    return out

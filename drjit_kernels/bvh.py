@@ -1,0 +1,86 @@
+"""The neutral binary BVH that every builder produces and every layout packs.
+
+Plain numpy arrays, one entry per node, root at index 0. A node is either inner
+(``count == 0``, two children) or a leaf (``count > 0`` triangles, listed in
+``prim_index[first:first + count]``). Device layouts (``layout_bvh2``) are made
+from this by ``pack``; nothing here knows about Dr.Jit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class BVH:
+    lo: np.ndarray          # (N, 3) float32: node box minimum
+    hi: np.ndarray          # (N, 3) float32: node box maximum
+    left: np.ndarray        # (N,) int32: first child of an inner node, -1 for a leaf
+    right: np.ndarray       # (N,) int32: second child of an inner node, -1 for a leaf
+    first: np.ndarray       # (N,) int32: a leaf's first entry in prim_index, 0 for inner nodes
+    count: np.ndarray       # (N,) int32: a leaf's triangle count, 0 for inner nodes
+    prim_index: np.ndarray  # (R,) uint32: triangle ids in leaf order (R references)
+    n_triangles: int        # triangles in the input (referenced or not)
+    builder: str = "sah"
+    options: dict = field(default_factory=dict)
+    sah_cost: float = 0.0
+    depth: int = 0          # levels below the root (a lone root leaf has depth 0)
+    build_seconds: float = 0.0
+    cached: bool = False
+    excluded: int = 0       # input triangles left out (non-finite vertices)
+    vertices: np.ndarray | None = field(default=None, repr=False)  # the input, for pack()
+    faces: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.lo.shape[0])
+
+    @property
+    def n_leaves(self) -> int:
+        return int(np.count_nonzero(self.count > 0))
+
+    @property
+    def is_leaf(self) -> np.ndarray:
+        return self.left < 0
+
+    def stats(self) -> dict:
+        leaves = self.count > 0
+        return {
+            "builder": self.builder,
+            "triangles": int(self.n_triangles),
+            "nodes": self.n_nodes,
+            "inner_nodes": int(np.count_nonzero(self.left >= 0)),
+            "leaves": self.n_leaves,
+            "avg_leaf_size": float(self.count[leaves].mean()) if leaves.any() else 0.0,
+            "max_leaf_size": int(self.count.max()) if self.n_nodes else 0,
+            "references": int(self.prim_index.shape[0]),
+            "sah_cost": float(self.sah_cost),
+            "depth": int(self.depth),
+            "build_seconds": float(self.build_seconds),
+            "cached": bool(self.cached),
+            "excluded_triangles": int(self.excluded),
+        }
+
+
+def surface_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Surface area 2(xy + yz + zx) of boxes; 0 for empty (inverted) boxes."""
+    e = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
+    return 2.0 * (e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0])
+
+
+def sah_cost(bvh: BVH, node_cost: float = 1.0, triangle_cost: float = 1.0) -> float:
+    """SAH cost of the tree under the paper's GPU cost model (node 1, triangle 1).
+
+    Sum over inner nodes of area/area(root) * node_cost plus sum over leaves of
+    area/area(root) * count * triangle_cost.
+    """
+    if bvh.n_nodes == 0:
+        return 0.0
+    area = surface_area(bvh.lo, bvh.hi)
+    root = area[0]
+    if not root > 0:
+        return float(node_cost + bvh.count.sum() * triangle_cost)
+    inner = bvh.left >= 0
+    return float((area[inner].sum() * node_cost + (area * bvh.count).sum() * triangle_cost) / root)

@@ -1,0 +1,116 @@
+"""TraversalConfig: the architecture knobs of the Aila–Laine kernel family.
+
+Every field is also a property of the Mitsuba integrator and an option of the command
+line, under the same name. Presets follow Table 2 of the 2012 addendum.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+CHOICES = {
+    "loop": ("while_while", "if_if"),
+    "postpone": (0, 1, 2),
+    "persistent": (False, True),
+    "int_minmax": (False, True),
+    "node_fetch": ("gather", "texture"),
+    "triangle_fetch": ("gather", "texture"),
+    "triangle_test": ("woop", "moller_trumbore", "watertight"),
+    "layout": ("bvh2",),
+}
+
+#: values that are part of the design but not built yet in this version.
+NOT_YET = {
+    "postpone": (1, 2),
+    "persistent": (True,),
+    "node_fetch": ("texture",),
+    "triangle_fetch": ("texture",),
+    "triangle_test": ("moller_trumbore", "watertight"),
+    "loop": ("if_if",),
+}
+
+
+@dataclass(frozen=True)
+class TraversalConfig:
+    """One traversal kernel variant.
+
+    loop            while_while | if_if: the two loop structures of the 2009 paper.
+    postpone        0 | 1 | 2: leaves a lane holds back while it keeps traversing.
+    persistent      lanes that take new rays from a global counter.
+    fetch_threshold 0 < x <= 1: dynamic fetch refills once fewer than this share of lanes work.
+    int_minmax      integer min/max on float bit patterns in the slab test (the VMIN/VMAX
+                    analogue); exact because tmin is clamped to +0 and origins/boxes carry no -0.0.
+    node_fetch      gather | texture: node data through plain gathers or the texture unit.
+    triangle_fetch  gather | texture: the same for triangle data.
+    triangle_test   woop | moller_trumbore | watertight.
+    stack_size      per-lane traversal stack entries (>= 2); the tree's depth must fit.
+    layout          bvh2: the paper's 64-byte two-child node.
+    """
+    loop: str = "while_while"
+    postpone: int = 0
+    persistent: bool = False
+    fetch_threshold: float = 0.6
+    int_minmax: bool = False
+    node_fetch: str = "gather"
+    triangle_fetch: str = "gather"
+    triangle_test: str = "woop"
+    stack_size: int = 64
+    layout: str = "bvh2"
+
+    def __post_init__(self):
+        for name, valid in CHOICES.items():
+            value = getattr(self, name)
+            if isinstance(valid[0], bool):
+                ok = isinstance(value, bool)
+            elif isinstance(valid[0], int):
+                ok = isinstance(value, int) and not isinstance(value, bool) and value in valid
+            else:
+                ok = value in valid
+            if not ok:
+                raise ValueError(f"TraversalConfig.{name}={value!r} is invalid; "
+                                 f"valid values: {', '.join(map(str, valid))}")
+            if value in NOT_YET.get(name, ()) and type(value) is type(valid[0]):
+                raise ValueError(f"TraversalConfig.{name}={value!r} is not implemented in this "
+                                 f"version of travlab; available now: "
+                                 f"{', '.join(str(v) for v in valid if v not in NOT_YET[name])}")
+        if not (isinstance(self.fetch_threshold, (int, float)) and not isinstance(self.fetch_threshold, bool)
+                and 0.0 < self.fetch_threshold <= 1.0):
+            raise ValueError(f"TraversalConfig.fetch_threshold={self.fetch_threshold!r} is invalid; "
+                             "valid values: a number with 0 < x <= 1")
+        if not (isinstance(self.stack_size, int) and not isinstance(self.stack_size, bool)
+                and 2 <= self.stack_size <= 1024):
+            raise ValueError(f"TraversalConfig.stack_size={self.stack_size!r} is invalid; "
+                             "valid values: an integer from 2 to 1024")
+
+    def flags(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> "TraversalConfig":
+        unknown = set(changes) - set(FIELDS)
+        if unknown:
+            raise ValueError(f"unknown traversal flag(s) {', '.join(sorted(unknown))}; "
+                             f"valid flags: {', '.join(FIELDS)}")
+        return dataclasses.replace(self, **changes)
+
+
+FIELDS = tuple(f.name for f in dataclasses.fields(TraversalConfig))
+
+#: Table 2 of the addendum, as far as this version expresses it (see README).
+PRESETS = {
+    "baseline": {},
+    "tesla": {"loop": "while_while", "int_minmax": False},
+    "fermi": {"loop": "while_while", "int_minmax": True},
+    "kepler": {"loop": "while_while", "int_minmax": True},
+}
+
+
+def resolve_config(spec="baseline", **overrides) -> TraversalConfig:
+    """A TraversalConfig from a preset name (or a TraversalConfig) plus flag overrides."""
+    if isinstance(spec, TraversalConfig):
+        base = spec
+    else:
+        if spec not in PRESETS:
+            raise ValueError(f"unknown traversal preset {spec!r}; valid presets: {', '.join(PRESETS)}")
+        base = TraversalConfig(**PRESETS[spec])
+    return base.replace(**overrides) if overrides else base

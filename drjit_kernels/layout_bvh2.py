@@ -1,0 +1,127 @@
+"""Layout ``bvh2``: the 2012 kernels' ``Compact2`` node and Woop triangle arrays.
+
+A node is 64 bytes, four float4 holding its two CHILD boxes:
+
+    [0] = (c0.lo.x, c0.hi.x, c0.lo.y, c0.hi.y)
+    [1] = (c1.lo.x, c1.hi.x, c1.lo.y, c1.hi.y)
+    [2] = (c0.lo.z, c0.hi.z, c1.lo.z, c1.hi.z)
+    [3] = (child0, child1, 0, 0)            as int32 bits
+
+A child >= 0 is an inner node, given as its float4 index (node * 4). A negative child is
+``~triAddr``, an implicit leaf: its triangles are the Woop records (3 float4) starting at
+float4 ``triAddr`` of the triangle array, ended by a terminator float4 whose x is -0.0.
+``tri_index[slot]`` maps the first float4 of a record back to the input triangle id.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import numpy as np
+
+from .backend import backend, upload
+from .bvh import BVH
+from .woop import TERMINATOR_BITS, woopify
+
+
+@dataclass
+class Bvh2:
+    """Device buffers of the bvh2 layout, plus what the host needs to know about them."""
+    nodes: object          # Float, 16 per node
+    tris: object           # Float, 4 per float4 slot
+    tri_index: object      # UInt32, one per float4 slot (terminators: 0xFFFFFFFF)
+    n_nodes: int
+    n_slots: int
+    n_triangles: int
+    depth: int
+    stack_size: int
+    backend: str
+    bvh: BVH
+    layout: str = "bvh2"
+
+    @property
+    def bytes(self) -> dict:
+        return {"nodes": 64 * self.n_nodes, "triangles": 16 * self.n_slots,
+                "tri_index": 4 * self.n_slots}
+
+    def bytes_per_triangle(self) -> float:
+        return sum(self.bytes.values()) / max(self.n_triangles, 1)
+
+
+def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
+    """The bvh2 arrays in numpy: (nodes (K,16) float32, tris (S,4) float32, tri_index (S,) uint32)."""
+    is_inner = bvh.left >= 0
+    leaf = ~is_inner
+    # Float4 slots of each leaf: 3 per triangle plus the terminator.
+    slots = np.where(leaf, 3 * bvh.count + 1, 0).astype(np.int64)
+    slot_start = np.cumsum(slots) - slots
+    n_slots = int(slots.sum())
+
+    if bvh.n_nodes == 1 or not is_inner[0]:
+        # A lone leaf root: give it an inner parent whose second child is an empty leaf.
+        node_ids = np.array([0], np.int64)
+        child0 = np.array([0]); child1 = np.array([-1])
+    else:
+        node_ids = np.flatnonzero(is_inner)
+        child0, child1 = bvh.left[node_ids].astype(np.int64), bvh.right[node_ids].astype(np.int64)
+    rank = np.full(bvh.n_nodes, -1, np.int64)
+    rank[node_ids] = np.arange(len(node_ids))
+
+    tris = np.zeros((n_slots + 1, 4), np.float32)    # the extra last slot: the empty leaf
+    tri_index = np.full(n_slots + 1, 0xFFFFFFFF, np.uint32)
+    tris.view(np.uint32)[slot_start[leaf] + 3 * bvh.count[leaf], 0] = TERMINATOR_BITS
+    tris.view(np.uint32)[n_slots, 0] = TERMINATOR_BITS
+
+    # Triangle records, leaf by leaf, in prim_index order.
+    leaves = np.flatnonzero(leaf & (bvh.count > 0))
+    cnt = bvh.count[leaves].astype(np.int64)
+    ref_leaf = np.repeat(np.arange(len(leaves)), cnt)
+    ref_rank = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    ref = bvh.first[leaves][ref_leaf].astype(np.int64) + ref_rank
+    prim = bvh.prim_index[ref].astype(np.int64)
+    rec = slot_start[leaves][ref_leaf] + 3 * ref_rank
+    f = np.asarray(faces, np.int64)[prim]
+    v = np.asarray(vertices, np.float32)
+    w = woopify(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+    for k in range(3):
+        tris[rec + k] = w[:, k]
+    tri_index[rec] = prim.astype(np.uint32)
+
+    def code(c):
+        inner = (c >= 0) & is_inner[np.maximum(c, 0)]
+        empty = c < 0
+        return np.where(empty, ~n_slots,
+                        np.where(inner, 4 * rank[np.maximum(c, 0)], ~slot_start[np.maximum(c, 0)]))
+
+    def box(c):
+        lo = np.where((c >= 0)[:, None], bvh.lo[np.maximum(c, 0)], bvh.lo[0][None, :])
+        hi = np.where((c >= 0)[:, None], bvh.hi[np.maximum(c, 0)], bvh.lo[0][None, :])
+        return lo.astype(np.float32) + np.float32(0.0), hi.astype(np.float32) + np.float32(0.0)
+
+    lo0, hi0 = box(child0)
+    lo1, hi1 = box(child1)
+    nodes = np.zeros((len(node_ids), 16), np.float32)
+    nodes[:, 0:4] = np.stack([lo0[:, 0], hi0[:, 0], lo0[:, 1], hi0[:, 1]], axis=1)
+    nodes[:, 4:8] = np.stack([lo1[:, 0], hi1[:, 0], lo1[:, 1], hi1[:, 1]], axis=1)
+    nodes[:, 8:12] = np.stack([lo0[:, 2], hi0[:, 2], lo1[:, 2], hi1[:, 2]], axis=1)
+    nodes.view(np.int32)[:, 12] = code(child0).astype(np.int32)
+    nodes.view(np.int32)[:, 13] = code(child1).astype(np.int32)
+    return nodes, tris, tri_index
+
+
+def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64) -> Bvh2:
+    """Upload ``bvh`` in the bvh2 layout to the active backend.
+
+    Raises ValueError when the tree is deeper than a ``stack_size`` stack can hold
+    (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry).
+    """
+    if bvh.depth > stack_size - 1:
+        raise ValueError(f"the BVH has depth {bvh.depth}, too deep for a traversal stack of "
+                         f"{stack_size} entries (needs stack_size >= {bvh.depth + 1})")
+    nodes, tris, tri_index = pack_arrays(bvh, vertices, faces)
+    t = backend()
+    return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float),
+                tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
+                n_triangles=int(bvh.n_triangles), depth=int(bvh.depth), stack_size=stack_size,
+                backend=t.name, bvh=bvh)

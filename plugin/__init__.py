@@ -1,0 +1,36 @@
+"""travlab's Mitsuba side: scenes to triangles, rays, Mitsuba's intersector, comparison,
+the benchmark and the command line.
+
+Import after ``mi.set_variant(...)``; ``use_variant()`` points the kernels at the
+backend of the active variant (call it again after changing the variant).
+"""
+
+from __future__ import annotations
+
+import mitsuba as mi
+
+import drjit_kernels as dk
+
+SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb", "llvm_rgb", "cuda_rgb")
+
+
+def use_variant(variant: str | None = None) -> str:
+    """Set (or keep) the Mitsuba variant and select the matching kernel backend."""
+    if variant is not None:
+        if variant not in mi.variants():
+            raise ValueError(f"Mitsuba variant {variant!r} is not available; available: "
+                             f"{', '.join(v for v in mi.variants() if v in SUPPORTED_VARIANTS)}")
+        if variant not in SUPPORTED_VARIANTS:
+            raise ValueError(f"variant {variant!r} is not supported by travlab; valid: "
+                             f"{', '.join(SUPPORTED_VARIANTS)}")
+        mi.set_variant(variant)
+    current = mi.variant()
+    if current is None:
+        mi.set_variant("llvm_ad_rgb")
+        current = "llvm_ad_rgb"
+    dk.set_backend("cuda" if current.startswith("cuda") else "llvm", ad="_ad_" in current)
+    return current
+
+
+if mi.variant() is not None and mi.variant() in SUPPORTED_VARIANTS:
+    use_variant()

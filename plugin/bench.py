@@ -1,0 +1,184 @@
+"""The benchmark: one scene's primary, AO and diffuse rays through travlab's kernels and
+Mitsuba's intersector, the same ray buffers for both, with agreement and MRays/s.
+
+Follows the paper's protocol (DESIGN.md): Morton-ordered primary rays, N secondary rays
+per primary hit in sorted batches of 2^20, AO rays of a fixed length (any hit), diffuse
+rays unbounded (closest hit), trace kernels timed alone after warm-up (median of repeats).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import drjit_kernels as dk
+from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
+                                          sorted_batches)
+from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
+
+from .compare import Agreement
+from .mitsuba_trace import mitsuba_any, mitsuba_closest
+from .primary_rays import primary_rays
+from .scene_triangles import load_scene, scene_triangles
+from .timing import kernel_ms, median_ms
+
+RAY_TYPES = ("primary", "ao", "diffuse")
+#: Mitsuba's default ray length, used for "unbounded" diffuse rays by both intersectors.
+UNBOUNDED = 3.4028234663852886e38
+
+
+@dataclass
+class BenchOptions:
+    ray_types: tuple = RAY_TYPES
+    configs: tuple = ("baseline",)
+    resolution: tuple | None = None     # None: the scene's film
+    spp2: int = 32                      # secondary rays per primary hit
+    warmup: int = 1
+    repeats: int = 3
+    sort: bool = True
+    batch_size: int = BATCH_SIZE
+    builder: str = "sah"
+    ao_radius: float | None = None      # None: the scene manifest's, else a default
+    skip_unsupported: bool = False
+    overrides: dict = field(default_factory=dict)   # flag overrides applied to every config
+
+
+class _NullProgress:
+    def stage(self, text, total=None): pass
+    def advance(self, n=1): pass
+    def build(self, done, total): pass
+
+
+def _secondary_sets(soup, prim_rays, pixels, hits, scene_box, opts, ao_radius):
+    """The AO and diffuse ray batches (Rays) from the primary hits."""
+    hit = hits["hit"]
+    o, d, _, _ = prim_rays.to_numpy()
+    o, d = o[hit].astype(np.float64), d[hit].astype(np.float64)
+    p = o + d * hits["t"][hit][:, None]
+    f = soup.faces[hits["tri"][hit]]
+    v = soup.vertices.astype(np.float64)
+    normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    so, sd, _ = secondary_rays(p, normal, d, pixels[hit], opts.spp2, *scene_box)
+    batches = sorted_batches(so, sd, *scene_box, batch_size=opts.batch_size, sort=opts.sort)
+    out = {}
+    for ray_type, tmax in (("ao", ao_radius), ("diffuse", UNBOUNDED)):
+        if ray_type in opts.ray_types:
+            out[ray_type] = [dk.Rays.from_numpy(so[b], sd[b], 0.0, tmax) for b in batches]
+    return out
+
+
+def _time_ours(accel, batches, cfg, any_hit, opts):
+    prepared = [prepare_rays(b) for b in batches]
+    results = None
+    samples = []
+    for rep in range(opts.warmup + opts.repeats):
+        total, results = 0.0, []
+        for p in prepared:
+            out, ms = kernel_ms(launch, accel, p, cfg, any_hit)
+            total += ms
+            results.append(out)
+        if rep >= opts.warmup:
+            samples.append(total)
+    hits = [finish_hits(accel, p[0], p[1], *r).numpy() for p, r in zip(prepared, results)]
+    return median_ms(samples), hits
+
+
+def _time_mitsuba(scene, batches, any_hit, coherent, opts):
+    fn = (lambda b: mitsuba_any(scene, b, coherent)) if any_hit else \
+         (lambda b: mitsuba_closest(scene, b, coherent))
+    samples, results = [], None
+    for rep in range(opts.warmup + opts.repeats):
+        total, results = 0.0, []
+        for b in batches:
+            out, ms = kernel_ms(fn, b)
+            total += ms
+            results.append(out)
+        if rep >= opts.warmup:
+            samples.append(total)
+    return median_ms(samples), results
+
+
+def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
+    """Benchmark rows (DESIGN.md's JSON schema) of one resolved scene for every ray type
+    and configuration of ``opts``."""
+    progress = progress or _NullProgress()
+    configs = [(name, dk.resolve_config(name, **opts.overrides)) for name in opts.configs]
+
+    progress.stage(f"{ref.name}: loading scene")
+    scene = load_scene(ref.xml_path)
+    soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported)
+    progress.stage(f"{ref.name}: building BVH ({soup.n_triangles:,} triangles)", total=soup.n_triangles)
+    t0 = time.perf_counter()
+    bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build)
+    build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0
+    accels = {}
+
+    def accel_for(cfg):
+        key = (cfg.layout, cfg.stack_size)
+        if key not in accels:
+            accels[key] = dk.pack(bvh, layout=cfg.layout, stack_size=cfg.stack_size)
+        check_accel(accels[key], cfg)
+        return accels[key]
+
+    if soup.n_triangles:
+        scene_box = (soup.vertices.min(0).astype(np.float64), soup.vertices.max(0).astype(np.float64))
+    else:
+        scene_box = (np.zeros(3), np.ones(3))
+    diag = float(np.linalg.norm(scene_box[1] - scene_box[0]))
+    ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * diag
+
+    prim, pixels = primary_rays(scene, opts.resolution)
+    base_accel = accel_for(configs[0][1])
+    prim_hits = dk.trace(base_accel, prim, configs[0][1]).numpy()
+    sets = {"primary": [prim]}
+    if {"ao", "diffuse"} & set(opts.ray_types):
+        progress.stage(f"{ref.name}: generating secondary rays")
+        sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
+
+    rows = []
+    common = {"scene": ref.name, "triangles": soup.n_triangles, "build_seconds": build_seconds,
+              "bvh": bvh.stats(), "resolution": list(opts.resolution or
+                                                     scene.sensors()[0].film().crop_size()),
+              "skipped_shapes": soup.skipped}
+    for ray_type in opts.ray_types:
+        batches = sets[ray_type]
+        n_rays = sum(len(b) for b in batches)
+        any_hit = ray_type == "ao"
+        progress.stage(f"{ref.name} {ray_type}: Mitsuba ({n_rays:,} rays)")
+        mi_ms, mi_out = _time_mitsuba(soup.scene, batches, any_hit, ray_type == "primary", opts)
+        mi_np = []
+        for out in mi_out:
+            if any_hit:
+                mi_np.append({"hit": np.array(out)})
+            else:
+                t, shape, prim_index, valid = out
+                gid = dr.select(valid, soup.global_ids(shape, prim_index), 0xFFFFFFFF)
+                mi_np.append({"hit": np.array(valid), "tri": np.array(gid), "t": np.array(t)})
+        for name, cfg in configs:
+            progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
+            ms, hits = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
+            agree = Agreement()
+            for h, m in zip(hits, mi_np):
+                if any_hit:
+                    agree.add_any(h["hit"], m["hit"])
+                else:
+                    agree.add_closest(h["hit"], h["tri"], h["t"], m["hit"], m["tri"], m["t"])
+            rows.append({
+                **common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
+                "rays": n_rays,
+                "mrays_per_s": n_rays / (ms * 1e3) if ms > 0 else None,
+                "mitsuba_mrays_per_s": n_rays / (mi_ms * 1e3) if mi_ms > 0 else None,
+                "kernel_ms": ms, "mitsuba_kernel_ms": mi_ms,
+                "hit_agreement": agree.hit_agreement,
+                "triangle_agreement": None if any_hit else agree.triangle_agreement,
+                "max_rel_t_error": None if any_hit else agree.max_rel_t_error,
+                "hits": agree.ours_hits, "mitsuba_hits": agree.mitsuba_hits,
+                "ao_radius": ao_radius if ray_type == "ao" else None,
+                "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
+                "bytes_per_triangle": accel_for(cfg).bytes_per_triangle(),
+            })
+    return rows

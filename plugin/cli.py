@@ -1,0 +1,165 @@
+"""The ``travlab`` command line: bench and scenes."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+
+RAY_TYPES = ("primary", "ao", "diffuse")
+
+
+def _resolution(text: str):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+        if w > 0 and h > 0:
+            return w, h
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"--res {text!r}: expected WIDTHxHEIGHT, e.g. 1024x768")
+
+
+def _ray_types(text: str):
+    items = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in items if x not in RAY_TYPES]
+    if bad or not items:
+        raise argparse.ArgumentTypeError(f"--rays {text!r}: valid ray types are {', '.join(RAY_TYPES)}")
+    return items
+
+
+def _positive_int(text: str):
+    try:
+        v = int(text)
+        if v > 0:
+            return v
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="travlab", description="Aila-Laine GPU ray traversal kernels "
+                                "in Dr.Jit, measured against Mitsuba 3's own intersector.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("bench", help="trace primary/AO/diffuse rays with travlab and Mitsuba; "
+                       "compare hits and MRays/s")
+    b.add_argument("scenes", nargs="*", metavar="SCENE",
+                   help="scene XML, folder or known name (default: the built-in scene)")
+    b.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
+    b.add_argument("--configs", default="baseline",
+                   help="comma-separated presets (baseline, tesla, fermi, kepler)")
+    b.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
+    b.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
+    b.add_argument("--spp2", type=_positive_int, default=32, help="secondary rays per primary hit")
+    b.add_argument("--repeats", type=_positive_int, default=None,
+                   help="timed runs per measurement (default 3 on llvm, 10 on cuda)")
+    b.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 / 2)")
+    b.add_argument("--no-sort", action="store_true", help="do not sort secondary rays")
+    b.add_argument("--batch", type=_positive_int, default=1 << 20, help="secondary rays per batch")
+    b.add_argument("--builder", default="sah", help="BVH builder")
+    b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
+    b.add_argument("--skip-unsupported", action="store_true",
+                   help="leave non-mesh shapes out of both intersectors instead of failing")
+    b.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    from drjit_kernels.config import FIELDS
+    for name in FIELDS:
+        b.add_argument(f"--{name.replace('_', '-')}", dest=f"flag_{name}", default=None,
+                       metavar="VALUE", help=f"override TraversalConfig.{name} for every config")
+
+    sub.add_parser("scenes", help="list the scenes travlab knows")
+    return p
+
+
+def _flag_value(name, text):
+    from drjit_kernels.config import CHOICES
+    lowered = text.lower()
+    if name in ("persistent", "int_minmax"):
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"--{name.replace('_', '-')} {text!r}: valid values are true, false")
+    if name in ("postpone", "stack_size"):
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"--{name.replace('_', '-')} {text!r}: expected an integer") from None
+    if name == "fetch_threshold":
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"--fetch-threshold {text!r}: expected a number in (0, 1]") from None
+    return text
+
+
+def cmd_scenes(args, console):
+    from rich.table import Table
+    from scenes.search import list_scenes
+    table = Table(title="travlab scenes")
+    for col in ("name", "source", "triangles", "ao_radius", "path"):
+        table.add_column(col)
+    for ref in list_scenes():
+        table.add_row(ref.name, ref.source, f"{ref.triangles:,}" if ref.triangles else "?",
+                      f"{ref.ao_radius:g}" if ref.ao_radius else "default",
+                      str(ref.xml_path) if ref.xml_path else "(generated on first use)")
+    console.print(table)
+    return 0
+
+
+def cmd_bench(args, console):
+    import plugin
+    from plugin.bench import BenchOptions, bench_scene
+    from plugin.progress import BenchProgress
+    from plugin.report import print_table, result_document
+    from scenes.search import DEFAULT_SCENE, resolve
+
+    variant = plugin.use_variant(args.variant)
+    cuda = variant.startswith("cuda")
+    overrides = {}
+    for name in __import__("drjit_kernels").FIELDS:
+        value = getattr(args, f"flag_{name}")
+        if value is not None:
+            overrides[name] = _flag_value(name, value)
+    configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
+    import drjit_kernels as dk
+    for name in configs:
+        dk.resolve_config(name, **overrides)          # fail early on bad presets or flags
+    opts = BenchOptions(ray_types=args.rays, configs=configs, resolution=args.res, spp2=args.spp2,
+                        warmup=args.warmup if args.warmup is not None else (2 if cuda else 1),
+                        repeats=args.repeats or (10 if cuda else 3), sort=not args.no_sort,
+                        batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
+                        skip_unsupported=args.skip_unsupported, overrides=overrides)
+    refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
+    rows = []
+    started = datetime.datetime.now(datetime.timezone.utc)
+    with BenchProgress(console) as progress:
+        for ref in refs:
+            rows.extend(bench_scene(ref, opts, progress))
+    doc = result_document(rows, variant, opts, started)
+    print_table(console, doc)
+    if args.json:
+        from plugin.atomic_file import write_json
+        write_json(args.json, doc)
+        console.print(f"wrote {args.json}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from rich.console import Console
+    console = Console(stderr=False)
+    args = parser().parse_args(argv)
+    try:
+        if args.command == "scenes":
+            return cmd_scenes(args, console)
+        return cmd_bench(args, console)
+    except (ValueError, OSError) as e:
+        console.print(f"[bold red]travlab: error:[/] {e}", highlight=False)
+        return 2
+    except KeyboardInterrupt:
+        console.print("[bold red]travlab: interrupted[/]")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

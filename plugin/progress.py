@@ -1,0 +1,36 @@
+"""Progress display for long work (BVH builds, benchmark stages), on the terminal."""
+
+from __future__ import annotations
+
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+
+class BenchProgress:
+    """A rich progress line per stage; builds report triangles placed in leaves."""
+
+    def __init__(self, console):
+        self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                                  TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+                                  console=console, transient=False)
+        self._task = None
+
+    def __enter__(self):
+        self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._finish()
+        return self._progress.__exit__(*exc)
+
+    def _finish(self):
+        if self._task is not None:
+            task = self._progress.tasks[-1]
+            self._progress.update(self._task, completed=task.total or 1, total=task.total or 1)
+
+    def stage(self, text, total=None):
+        self._finish()
+        self._task = self._progress.add_task(text, total=total)
+
+    def build(self, done, total):
+        if self._task is not None:
+            self._progress.update(self._task, completed=done, total=max(total, 1))

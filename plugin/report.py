@@ -1,0 +1,56 @@
+"""The benchmark's result document (DESIGN.md's JSON schema) and its terminal table."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+from importlib import metadata
+
+import drjit as dr
+import mitsuba as mi
+
+from .device import device_name
+
+
+def travlab_version() -> str:
+    try:
+        return metadata.version("travlab")
+    except metadata.PackageNotFoundError:
+        return "0.1.0+source"
+
+
+def result_document(rows, variant, opts, started) -> dict:
+    return {
+        "travlab_version": travlab_version(),
+        "variant": variant,
+        "device": device_name(variant),
+        "date": started.isoformat(timespec="seconds"),
+        "mitsuba_version": mi.__version__,
+        "drjit_version": dr.__version__,
+        "options": {k: (list(v) if isinstance(v, tuple) else v)
+                    for k, v in dataclasses.asdict(opts).items()},
+        "timing": "trace kernels only (Dr.Jit kernel history), median of repeats after warm-up",
+        "runs": rows,
+    }
+
+
+def _pct(x):
+    return "-" if x is None else f"{100 * x:.3f}%"
+
+
+def print_table(console, doc):
+    from rich.table import Table
+    table = Table(title=f"travlab {doc['travlab_version']} on {doc['device']} ({doc['variant']})")
+    for col, just in (("scene", "left"), ("tris", "right"), ("rays", "left"), ("config", "left"),
+                      ("count", "right"), ("travlab MRays/s", "right"), ("Mitsuba MRays/s", "right"),
+                      ("ratio", "right"), ("hit agree", "right"), ("tri agree", "right"),
+                      ("max rel t err", "right")):
+        table.add_column(col, justify=just)
+    for r in doc["runs"]:
+        ours, theirs = r["mrays_per_s"], r["mitsuba_mrays_per_s"]
+        table.add_row(r["scene"], f"{r['triangles']:,}", r["ray_type"], r["config"], f"{r['rays']:,}",
+                      f"{ours:.1f}" if ours else "-", f"{theirs:.1f}" if theirs else "-",
+                      f"{ours / theirs:.2f}x" if ours and theirs else "-",
+                      _pct(r["hit_agreement"]), _pct(r["triangle_agreement"]),
+                      "-" if r["max_rel_t_error"] is None else f"{r['max_rel_t_error']:.1e}")
+    console.print(table)

@@ -1,0 +1,98 @@
+"""Mitsuba scene -> TriangleSoup: world-space triangles and the map from Mitsuba's
+(shape, primitive) to travlab's global triangle id."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+
+class SceneError(ValueError):
+    """A scene travlab cannot use as asked (file, shape or option named in the message)."""
+
+
+@dataclass
+class TriangleSoup:
+    vertices: np.ndarray              # (V, 3) float32, world space
+    faces: np.ndarray                 # (M, 3) uint32 into vertices
+    shapes: list                      # per mesh shape: (name, first triangle id, triangle count)
+    id_table: object                  # mi.UInt32: shape registry id -> first global triangle id
+    skipped: list = field(default_factory=list)   # names of non-mesh shapes left out
+    scene: object = None              # the mi.Scene Mitsuba's intersector should trace
+
+    @property
+    def n_triangles(self) -> int:
+        return int(self.faces.shape[0])
+
+    def global_ids(self, shape_ptr, prim_index):
+        """Global triangle ids of Mitsuba hits (``pi.shape``, ``pi.prim_index``)."""
+        sid = dr.reinterpret_array(mi.UInt32, shape_ptr)
+        return dr.gather(mi.UInt32, self.id_table, sid) + prim_index
+
+
+def _shape_name(shape) -> str:
+    return f"{type(shape).__name__} '{shape.id()}'"
+
+
+def load_scene(path, **params) -> mi.Scene:
+    """mi.load_file with errors that name the file."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise SceneError(f"scene file not found: {path}")
+    try:
+        return mi.load_file(path, **params)
+    except Exception as e:  # Mitsuba reports XML and plugin errors as RuntimeError
+        raise SceneError(f"could not load scene {path}: {e}") from None
+
+
+def scene_triangles(scene, skip_unsupported: bool = False) -> TriangleSoup:
+    """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup.
+
+    Analytic shapes (sphere, disk, cylinder, ...) and instances cannot be traced by the
+    travlab kernels: they raise SceneError naming them, unless ``skip_unsupported``, in
+    which case they are left out here AND from the scene Mitsuba traces for comparison.
+    """
+    if not isinstance(scene, mi.Scene):
+        scene = load_scene(scene)
+    meshes, others = [], []
+    for shape in scene.shapes():
+        (meshes if shape.is_mesh() else others).append(shape)
+    if others and not skip_unsupported:
+        names = ", ".join(_shape_name(s) for s in others[:5]) + (" ..." if len(others) > 5 else "")
+        raise SceneError(f"the scene has {len(others)} shape(s) that are not triangle meshes "
+                         f"({names}); travlab traces triangle meshes only. Pass "
+                         "skip_unsupported=True (--skip-unsupported) to leave them out of both "
+                         "intersectors.")
+    meshes.sort(key=lambda s: s.id())
+    verts, faces, shapes = [], [], []
+    max_id = 0
+    ids = []
+    v_base = t_base = 0
+    for m in meshes:
+        v = np.array(m.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
+        f = np.array(m.faces_buffer(), dtype=np.uint32).reshape(-1, 3)
+        sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(m))[0])
+        ids.append((sid, t_base))
+        max_id = max(max_id, sid)
+        shapes.append((m.id(), t_base, len(f)))
+        verts.append(v)
+        faces.append(f + np.uint32(v_base))
+        v_base += len(v)
+        t_base += len(f)
+    table = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
+    for sid, base in ids:
+        table[sid] = base
+    if others:
+        trace_scene = mi.load_dict({"type": "scene", **{f"mesh_{i}": m for i, m in enumerate(meshes)}})
+        # Registry ids belong to the shape objects, so the table stays valid.
+    else:
+        trace_scene = scene
+    return TriangleSoup(
+        vertices=np.concatenate(verts) if verts else np.zeros((0, 3), np.float32),
+        faces=np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32),
+        shapes=shapes, id_table=mi.UInt32(table), skipped=[_shape_name(s) for s in others],
+        scene=trace_scene)

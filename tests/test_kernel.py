@@ -1,0 +1,128 @@
+"""The traversal kernel against brute force over all triangles (float64), on random
+scenes and hostile rays, for closest and any hit."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+import drjit_kernels as dk
+from oracle import EDGE, brute_force, unexplained_mismatches
+
+CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True)]
+
+
+def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-1, 1, (m, 1, 3))
+    tri = c + rng.normal(0, spread, (m, 3, 3))
+    if degenerate:   # zero-area: repeated vertex, collinear, a point
+        tri[:degenerate, 1] = tri[:degenerate, 0]
+        tri[degenerate:2 * degenerate, 2] = 0.5 * (tri[degenerate:2 * degenerate, 0] + tri[degenerate:2 * degenerate, 1])
+    if coplanar:     # exact duplicates and triangles sharing a plane
+        tri[-coplanar:] = tri[:coplanar]
+    v = tri.reshape(-1, 3).astype(np.float32)
+    return v, np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+
+
+def rays(seed, n, v):
+    rng = np.random.default_rng(seed + 1000)
+    o = rng.uniform(-1.6, 1.6, (n, 3)).astype(np.float32)
+    # a quarter of the origins inside the geometry's boxes: on or near triangles
+    k = n // 4
+    o[:k] = v[rng.integers(0, len(v), k)] + rng.normal(0, 0.01, (k, 3))
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    # axis-parallel rays, with -0.0 components
+    a = n // 8
+    d[k:k + a] = 0.0
+    d[k:k + a, rng.integers(0, 3, a)] = rng.choice([-1.0, 1.0], a)
+    d[k:k + a] *= np.where(rng.random((a, 3)) < 0.5, -1.0, 1.0).astype(np.float32)   # -0.0
+    return o, d
+
+
+def check(v, f, o, d, tmin, tmax, cfg):
+    bvh = dk.build(v, f, cache=False)
+    acc = dk.pack(bvh)
+    h = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax), cfg).numpy()
+    bad = unexplained_mismatches(o, d, tmin, tmax, v, f, h["hit"], h["tri"], h["t"])
+    assert len(bad) == 0, f"{len(bad)} rays differ from brute force, e.g. ray {bad[:5]}"
+    a = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax), cfg, any_hit=True).numpy()
+    bt, bi, bm = brute_force(o, d, tmin, tmax, v, f)
+    differ = np.flatnonzero(a["hit"] != (bi >= 0))
+    # an any-hit answer may differ only where the closest kernel found a near-edge crossing
+    assert all(bm[k] < EDGE or h["hit"][k] == a["hit"][k] for k in differ), differ[:5]
+    assert np.array_equal(a["hit"], h["hit"]), "any hit and closest hit disagree on occlusion"
+    return h, bi
+
+
+@pytest.mark.parametrize("seed,cfg", list(itertools.product(range(3), CONFIGS)))
+def test_random_scene_closest_and_any(seed, cfg):
+    v, f = soup(seed)
+    o, d = rays(seed, 3000, v)
+    h, bi = check(v, f, o, d, 0.0, np.inf, cfg)
+    assert (bi >= 0).sum() > 300   # the test exercises hits, not just misses
+
+
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_tmin_tmax_limits(cfg):
+    v, f = soup(7)
+    o, d = rays(7, 3000, v)
+    rng = np.random.default_rng(3)
+    tmin = rng.uniform(0, 1.0, len(o)).astype(np.float32)
+    tmax = (tmin + rng.uniform(0, 2.0, len(o))).astype(np.float32)
+    check(v, f, o, d, tmin, tmax, cfg)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_degenerate_and_coplanar_triangles(cfg):
+    v, f = soup(11, m=500, degenerate=40, coplanar=60)
+    o, d = rays(11, 3000, v)
+    check(v, f, o, d, 0.0, np.inf, cfg)
+
+
+def test_single_triangle_and_lone_leaf():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    f = np.array([[0, 1, 2]], np.uint32)
+    o = np.array([[0.2, 0.2, 1], [0.8, 0.8, 1], [0.2, 0.2, -1]], np.float32)
+    d = np.array([[0, 0, -1], [0, 0, -1], [0, 0, 1]], np.float32)
+    h = dk.trace(dk.pack(dk.build(v, f, cache=False)), dk.Rays.from_numpy(o, d)).numpy()
+    assert h["hit"].tolist() == [True, False, True]
+    assert h["tri"][0] == 0 and abs(h["t"][0] - 1) < 1e-6
+    # Mitsuba's barycentrics: p = (1-u-v) v0 + u v1 + v v2
+    assert abs(h["u"][0] - 0.2) < 1e-6 and abs(h["v"][0] - 0.2) < 1e-6
+
+
+def test_empty_scene_all_misses():
+    v = np.zeros((0, 3), np.float32)
+    f = np.zeros((0, 3), np.uint32)
+    o, d = rays(1, 100, np.zeros((1, 3), np.float32))
+    for any_hit in (False, True):
+        h = dk.trace(dk.pack(dk.build(v, f, cache=False)), dk.Rays.from_numpy(o, d), any_hit=any_hit).numpy()
+        assert not h["hit"].any()
+        assert (h["tri"] == dk.NO_HIT).all()
+
+
+def test_invalid_rays_miss():
+    v, f = soup(2, m=50)
+    acc = dk.pack(dk.build(v, f, cache=False))
+    nan = np.float32(np.nan)
+    o = np.array([[0, 0, 0], [nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]], np.float32)
+    d = np.array([[1, 0, 0], [1, 0, 0], [0, 0, 0], [np.inf, 0, 0], [0, 1, 0]], np.float32)
+    tmin = np.array([0, 0, 0, 0, 5], np.float32)
+    tmax = np.array([np.nan, np.inf, np.inf, np.inf, 1], np.float32)   # NaN tmax; tmin > tmax
+    h = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax)).numpy()
+    assert not h["hit"].any()
+
+
+def test_shape_errors():
+    with pytest.raises(ValueError, match="shape"):
+        dk.Rays.from_numpy(np.zeros((4, 2)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="directions"):
+        dk.Rays.from_numpy(np.zeros((4, 3)), np.zeros((5, 3)))
+
+
+def test_stack_too_small_is_an_error_at_pack_time():
+    v, f = soup(4, m=2000)
+    bvh = dk.build(v, f, cache=False)
+    with pytest.raises(ValueError, match="stack"):
+        dk.pack(bvh, stack_size=bvh.depth)

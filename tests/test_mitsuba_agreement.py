@@ -1,0 +1,44 @@
+"""travlab's kernels and Mitsuba's own intersector on the same rays of the benchmark
+scenes, through the benchmark pipeline itself, at reduced resolution."""
+
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+
+import plugin  # noqa: E402
+from plugin.bench import BenchOptions, bench_scene  # noqa: E402
+
+plugin.use_variant("llvm_ad_rgb")
+
+SCENES = ("sibenik", "crytek_sponza")
+_rows = {}
+
+
+def rows_of(name, shared_scene):
+    if name not in _rows:
+        ref = shared_scene(name)
+        opts = BenchOptions(resolution=(192, 144), spp2=4, warmup=0, repeats=1,
+                            configs=("baseline", "kepler"))
+        _rows[name] = bench_scene(ref, opts)
+    return _rows[name]
+
+
+@pytest.mark.parametrize("scene", SCENES)
+@pytest.mark.parametrize("ray_type", ("primary", "ao", "diffuse"))
+def test_agreement_with_mitsuba(scene, ray_type, shared_scene):
+    for row in (r for r in rows_of(scene, shared_scene) if r["ray_type"] == ray_type):
+        assert row["rays"] > 10000
+        assert row["hits"] > 0.2 * row["rays"], "too few hits for a meaningful comparison"
+        assert row["hit_agreement"] >= 0.9999, row
+        if ray_type != "ao":
+            assert row["triangle_agreement"] >= 0.9999, row
+        assert row["mrays_per_s"] > 0 and row["mitsuba_mrays_per_s"] > 0
+
+
+def test_schema_fields(shared_scene):
+    required = {"scene", "triangles", "ray_type", "config", "flags", "rays", "mrays_per_s",
+                "mitsuba_mrays_per_s", "hit_agreement", "triangle_agreement", "max_rel_t_error",
+                "build_seconds"}
+    for row in rows_of("sibenik", shared_scene):
+        assert required <= set(row)
+        assert row["triangles"] == 76529
