@@ -8,6 +8,7 @@
 import numpy as np
 
 from .backend import backend, set_backend
+from .build import build as _build
 from .bvh import BVH, sah_cost
 from .config import FIELDS, PRESETS, TraversalConfig, resolve_config
 from .layout_bvh2 import Bvh2, pack_bvh2
@@ -34,7 +35,6 @@ def pack(bvh: BVH, layout: str = "bvh2", stack_size: int = 64, vertices=None, fa
 
 def build(vertices, faces, builder: str = "sah", **options) -> BVH:
     """Build a BVH over triangles (numpy (N,3) float32 vertices, (M,3) uint32 faces)."""
-    from .build import build as _build
     bvh = _build(vertices, faces, builder=builder, **options)
     bvh.vertices = np.asarray(vertices, np.float32)
     bvh.faces = np.asarray(faces, np.uint32)

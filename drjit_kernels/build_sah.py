@@ -89,7 +89,8 @@ def _segment_bounds(rows: np.ndarray, seg: np.ndarray, off: np.ndarray):
 
 
 def _area_dtype(lo: np.ndarray, hi: np.ndarray, n: int):
-    """float32 for the sweep's areas and costs where the scene's scale cannot overflow them."""
+    """float32 for the sweep's areas and costs (half the memory traffic) unless the
+    scene's extent could overflow or underflow them, then float64."""
     extent = float(np.max(hi.astype(np.float64) - lo))
     return np.float32 if 1e-12 < extent and 3.0 * extent * extent * n < 1e36 else np.float64
 
@@ -178,11 +179,11 @@ def _binned_splits(tri, cnt, cmin, cmax, classes: np.ndarray, limit: int, dtype)
     n_left = np.empty((n, 3), np.int64)
     box = np.empty((6, n), np.float32)
     for c in np.flatnonzero(members):
-        k, m = int(classes[c]), int(members[c])
+        nbins, m = int(classes[c]), int(members[c])
         cells = slice(int(block_base[c]), int(block_base[c] + block_size[c]))
         nodes = order[first_member[c]:first_member[c] + m]
-        c_cost, c_plane, c_left, whole = _sweep(bounds[:, cells].reshape(6, k, 3 * m),
-                                                counts[cells].reshape(k, 3 * m),
+        c_cost, c_plane, c_left, whole = _sweep(bounds[:, cells].reshape(6, nbins, 3 * m),
+                                                counts[cells].reshape(nbins, 3 * m),
                                                 np.repeat(cnt[nodes], 3), limit, dtype)
         cost[nodes] = c_cost.reshape(m, 3)
         plane[nodes] = c_plane.reshape(m, 3)
@@ -229,6 +230,7 @@ def _partition(side, n_left, n_right):
 
 
 def _empty_bvh(n_triangles: int) -> BVH:
+    """A lone empty leaf with a zero box: the tree over no triangles."""
     z = np.zeros((1, 3), np.float32)
     return BVH(lo=z, hi=z.copy(), left=np.full(1, -1, np.int32), right=np.full(1, -1, np.int32),
                first=np.zeros(1, np.int32), count=np.zeros(1, np.int32),
@@ -257,7 +259,7 @@ def build_sah(vertices, faces, *, max_leaf_size: int = 8, bins: int = 32, max_de
     n_triangles = int(np.shape(faces)[0])
     ids, tri = triangle_bounds(vertices, faces)
     n_refs = ids.shape[0]
-    if n_refs > leaf_max * 2 ** max_depth:
+    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
         raise ValueError(
             f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
             f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
@@ -292,7 +294,6 @@ def _build(ids, tri, n_triangles: int, options: dict, progress):
     count = np.zeros(capacity, np.int32)
     prim = np.empty(n_refs, np.uint32)
     dtype = _area_dtype(tri[:3].min(axis=1), tri[3:6].max(axis=1), n_refs)
-
     classes = bin_classes(bins)
 
     node = np.zeros(1, np.int64)
@@ -307,7 +308,7 @@ def _build(ids, tri, n_triangles: int, options: dict, progress):
         remaining = max_depth - level
         if remaining > 0:
             cmin, cmax = _segment_bounds(tri[6:], seg, off)
-            limit = leaf_max * 2 ** min(remaining - 1, 48)
+            limit = min(leaf_max * 2 ** min(remaining - 1, 62), 2 ** 62)
             best, axis, threshold, n_left, box, cell = _binned_splits(tri, cnt, cmin, cmax, classes, limit, dtype)
             area = half_area(box)
             with np.errstate(invalid="ignore"):

@@ -22,12 +22,9 @@ CHOICES = {
 
 #: values that are part of the design but not built yet in this version.
 NOT_YET = {
-    "postpone": (1, 2),
     "persistent": (True,),
     "node_fetch": ("texture",),
     "triangle_fetch": ("texture",),
-    "triangle_test": ("moller_trumbore", "watertight"),
-    "loop": ("if_if",),
 }
 
 
@@ -78,6 +75,10 @@ class TraversalConfig:
                 and 0.0 < self.fetch_threshold <= 1.0):
             raise ValueError(f"TraversalConfig.fetch_threshold={self.fetch_threshold!r} is invalid; "
                              "valid values: a number with 0 < x <= 1")
+        if self.postpone and self.loop != "while_while":
+            raise ValueError(f"TraversalConfig.postpone={self.postpone} needs loop='while_while' "
+                             f"(speculative traversal parks leaves between the node and leaf "
+                             f"loops); with loop={self.loop!r} use postpone=0")
         if not (isinstance(self.stack_size, int) and not isinstance(self.stack_size, bool)
                 and 2 <= self.stack_size <= 1024):
             raise ValueError(f"TraversalConfig.stack_size={self.stack_size!r} is invalid; "

@@ -11,6 +11,8 @@ A child >= 0 is an inner node, given as its float4 index (node * 4). A negative 
 ``~triAddr``, an implicit leaf: its triangles are the Woop records (3 float4) starting at
 float4 ``triAddr`` of the triangle array, ended by a terminator float4 whose x is -0.0.
 ``tri_index[slot]`` maps the first float4 of a record back to the input triangle id.
+A parallel array ``verts`` holds the raw vertices (v0, v1, v2 as float4) in the same
+slots, for the triangle tests that work on vertices (Möller–Trumbore, watertight).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from .woop import TERMINATOR_BITS, woopify
 class Bvh2:
     """Device buffers of the bvh2 layout, plus what the host needs to know about them."""
     nodes: object          # Float, 16 per node
-    tris: object           # Float, 4 per float4 slot
+    tris: object           # Float, 4 per float4 slot: Woop records
+    verts: object          # Float, 4 per float4 slot: raw vertex records
     tri_index: object      # UInt32, one per float4 slot (terminators: 0xFFFFFFFF)
     n_nodes: int
     n_slots: int
@@ -42,6 +45,7 @@ class Bvh2:
 
     @property
     def bytes(self) -> dict:
+        """Device memory one kernel reads: nodes, one triangle array, the slot map."""
         return {"nodes": 64 * self.n_nodes, "triangles": 16 * self.n_slots,
                 "tri_index": 4 * self.n_slots}
 
@@ -50,7 +54,8 @@ class Bvh2:
 
 
 def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
-    """The bvh2 arrays in numpy: (nodes (K,16) float32, tris (S,4) float32, tri_index (S,) uint32)."""
+    """The bvh2 arrays in numpy: nodes (K,16) float32, Woop tris (S,4) float32, raw verts
+    (S,4) float32 and tri_index (S,) uint32."""
     is_inner = bvh.left >= 0
     leaf = ~is_inner
     # Float4 slots of each leaf: 3 per triangle plus the terminator.
@@ -70,8 +75,9 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
 
     tris = np.zeros((n_slots + 1, 4), np.float32)    # the extra last slot: the empty leaf
     tri_index = np.full(n_slots + 1, 0xFFFFFFFF, np.uint32)
-    tris.view(np.uint32)[slot_start[leaf] + 3 * bvh.count[leaf], 0] = TERMINATOR_BITS
-    tris.view(np.uint32)[n_slots, 0] = TERMINATOR_BITS
+    ends = np.concatenate([slot_start[leaf] + 3 * bvh.count[leaf], [n_slots]])
+    tris.view(np.uint32)[ends, 0] = TERMINATOR_BITS
+    verts = tris.copy()
 
     # Triangle records, leaf by leaf, in prim_index order.
     leaves = np.flatnonzero(leaf & (bvh.count > 0))
@@ -86,6 +92,7 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
     w = woopify(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     for k in range(3):
         tris[rec + k] = w[:, k]
+        verts[rec + k, :3] = v[f[:, k]] + np.float32(0.0)   # -0.0 -> +0.0: never a terminator
     tri_index[rec] = prim.astype(np.uint32)
 
     def code(c):
@@ -107,7 +114,7 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
     nodes[:, 8:12] = np.stack([lo0[:, 2], hi0[:, 2], lo1[:, 2], hi1[:, 2]], axis=1)
     nodes.view(np.int32)[:, 12] = code(child0).astype(np.int32)
     nodes.view(np.int32)[:, 13] = code(child1).astype(np.int32)
-    return nodes, tris, tri_index
+    return nodes, tris, verts, tri_index
 
 
 def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64) -> Bvh2:
@@ -119,9 +126,9 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
     if bvh.depth > stack_size - 1:
         raise ValueError(f"the BVH has depth {bvh.depth}, too deep for a traversal stack of "
                          f"{stack_size} entries (needs stack_size >= {bvh.depth + 1})")
-    nodes, tris, tri_index = pack_arrays(bvh, vertices, faces)
+    nodes, tris, verts, tri_index = pack_arrays(bvh, vertices, faces)
     t = backend()
-    return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float),
+    return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),
                 tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
                 n_triangles=int(bvh.n_triangles), depth=int(bvh.depth), stack_size=stack_size,
                 backend=t.name, bvh=bvh)

@@ -8,6 +8,7 @@ from .backend import backend
 from .config import TraversalConfig, resolve_config
 from .layout_bvh2 import Bvh2
 from .rays import Hits, Rays
+from .traverse_if_if import trace_if_if
 from .traverse_while_while import trace_while_while
 
 
@@ -46,46 +47,54 @@ def prepare_rays(rays: Rays):
     return prepared
 
 
-def launch(accel: Bvh2, prepared, cfg: TraversalConfig, any_hit: bool):
-    """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr) per ray."""
+def launch(accel: Bvh2, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
+    """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
     o, d, tmin, tmax, valid = prepared
-    hitT, hitAddr = trace_while_while(accel.nodes, accel.tris, o, d, tmin, tmax, valid,
-                                      any_hit, cfg.int_minmax, cfg.stack_size)
-    dr.eval(hitT, hitAddr)
-    return hitT, hitAddr
+    if cfg.loop == "while_while":
+        out = trace_while_while(accel.nodes, accel.tris, accel.verts, o, d, tmin, tmax, valid,
+                                any_hit, cfg.int_minmax, cfg.stack_size, cfg.postpone,
+                                cfg.triangle_test, stats)
+    else:
+        out = trace_if_if(accel.nodes, accel.tris, accel.verts, o, d, tmin, tmax, valid,
+                          any_hit, cfg.int_minmax, cfg.stack_size, cfg.triangle_test, stats)
+    dr.eval(out)
+    return out
 
 
 def trace(accel: Bvh2, rays: Rays, config: TraversalConfig | str = "baseline",
-          any_hit: bool = False) -> Hits:
+          any_hit: bool = False, stats: bool = False) -> Hits:
     """Closest hit (or any hit with ``any_hit=True``) of every ray.
 
     Returns Hits with t (inf on a miss), triangle id (NO_HIT on a miss), Mitsuba-style
-    barycentrics u, v and the hit mask. Three kernels run: ray preparation, the trace
-    kernel (launch) and the hit post-processing (ids, barycentrics).
+    barycentrics u, v and the hit mask; with ``stats``, ``Hits.stats`` holds per-ray
+    UInt32 counters (inner_nodes, leaves, triangle_tests, iterations). Three kernels run:
+    ray preparation, the trace kernel (launch) and the hit post-processing.
     """
     cfg = config if isinstance(config, TraversalConfig) else resolve_config(config)
     check_accel(accel, cfg)
     prepared = prepare_rays(rays)
-    hitT, hitAddr = launch(accel, prepared, cfg, any_hit)
-    return finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr)
+    hitT, hitAddr, counters = launch(accel, prepared, cfg, any_hit, stats)
+    hits = finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr)
+    hits.stats = counters
+    return hits
 
 
 def finish_hits(accel: Bvh2, o, d, hitT, hitAddr) -> Hits:
-    """Hits from a kernel's (hitT, hitAddr): triangle ids and barycentrics of the hits."""
+    """Hits from a kernel's (hitT, hitAddr): triangle ids, and barycentrics from the raw
+    vertices at the kernel's t (the same for every triangle test)."""
     t = backend()
     hit = hitAddr >= 0
     slot = t.UInt32(dr.select(hit, hitAddr, 0))
-    w0 = dr.gather(t.Array4f, accel.tris, slot, hit)
-    w1 = dr.gather(t.Array4f, accel.tris, slot + 1, hit)
-    w2 = dr.gather(t.Array4f, accel.tris, slot + 2, hit)
-    # Woop gives the weights of v0, v1 at the kernel's t; Mitsuba reports those of v1, v2.
-    Ox = w1.w + dr.fma(o.x, w1.x, dr.fma(o.y, w1.y, o.z * w1.z))
-    Dx = dr.fma(d.x, w1.x, dr.fma(d.y, w1.y, d.z * w1.z))
-    Oy = w2.w + dr.fma(o.x, w2.x, dr.fma(o.y, w2.y, o.z * w2.z))
-    Dy = dr.fma(d.x, w2.x, dr.fma(d.y, w2.y, d.z * w2.z))
-    bu = dr.fma(hitT, Dx, Ox)
-    bv = dr.fma(hitT, Dy, Oy)
+    v0, v1, v2 = (t.Array3f(dr.gather(t.Array4f, accel.verts, slot + k, hit).xyz) for k in range(3))
+    p = dr.fma(d, hitT, o)
+    # Mitsuba's convention: p = (1 - u - v) v0 + u v1 + v v2.
+    e1, e2, ep = v1 - v0, v2 - v0, p - v0
+    d11, d12, d22 = dr.dot(e1, e1), dr.dot(e1, e2), dr.dot(e2, e2)
+    dp1, dp2 = dr.dot(ep, e1), dr.dot(ep, e2)
+    inv = dr.rcp(d11 * d22 - d12 * d12)
+    u = (d22 * dp1 - d12 * dp2) * inv
+    v = (d11 * dp2 - d12 * dp1) * inv
     tri = dr.select(hit, dr.gather(t.UInt32, accel.tri_index, slot, hit), 0xFFFFFFFF)
-    out = Hits(t=dr.select(hit, hitT, dr.inf), tri=tri,
-               u=dr.select(hit, bv, 0.0), v=dr.select(hit, 1.0 - bu - bv, 0.0), hit=hit)
+    out = Hits(t=dr.select(hit, hitT, dr.inf), tri=tri, u=dr.select(hit, u, 0.0),
+               v=dr.select(hit, v, 0.0), hit=hit)
     return out.eval()

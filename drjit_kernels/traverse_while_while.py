@@ -4,6 +4,14 @@ An outer loop alternates two inner loops: the first walks inner nodes until the 
 reaches a leaf (or runs out of work), the second tests the leaf's triangles, and those
 of any leaf popped right after it. Each lane keeps its own stack in local memory, with
 the entrypoint sentinel at the bottom.
+
+Speculative traversal (``postpone`` = 1 or 2): a lane that reaches a leaf parks it in
+``leafAddr`` (``leafAddr2``), pops, and keeps walking inner nodes; it leaves the node loop
+when it meets one leaf more than it can park, or its stack is empty. The CUDA kernels also
+leave the loop as soon as every lane of the warp holds a leaf (``__any``); Dr.Jit has no
+warp vote, so here each lane decides for itself, and the loop runs while any lane of the
+SIMD packet (LLVM) or warp (CUDA) still walks nodes, which is what the hardware does
+with a divergent loop.
 """
 
 from __future__ import annotations
@@ -12,35 +20,44 @@ import drjit as dr
 
 from .backend import backend
 from .ray_box import intersect_children, inverse_direction
-from .triangle_woop import intersect_woop
 from .syntax import syntax
-from .woop import TERMINATOR_BITS
+from .triangle_test import ray_setup, test_slot
 
 #: bottom-of-stack marker of the 2012 kernels; never a valid node or leaf address.
 ENTRYPOINT_SENTINEL = 0x76543210
 
 
 @syntax
-def trace_while_while(nodes, tris, o, d, tmin, tmax, active, any_hit: bool, int_minmax: bool,
-                      stack_size: int):
-    """(hitT, hitAddr) per ray: the hit distance and the float4 slot of the hit triangle's
-    Woop record (-1 on a miss). Rays must have canonical values (see trace.canonical_rays);
-    inactive lanes start at the sentinel and report a miss."""
+def trace_while_while(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: bool,
+                      int_minmax: bool, stack_size: int, postpone: int, triangle_test: str,
+                      stats: bool):
+    """(hitT, hitAddr, counters) per ray: the hit distance, the float4 slot of the hit
+    triangle's record (-1 on a miss) and, with ``stats``, per-ray work counters (else
+    None). Rays must be canonical (see trace.canonical_rays); inactive lanes start at
+    the sentinel and report a miss."""
     t = backend()
     Int32, UInt32, Float, Array4f = t.Int32, t.UInt32, t.Float, t.Array4f
     n = dr.width(tmax)
 
     idir = inverse_direction(d)
     ood = o * idir
+    setup = ray_setup(triangle_test, d)
     hitT = Float(tmax)
     hitAddr = dr.full(Int32, -1, n)
     nodeAddr = dr.select(active, dr.zeros(Int32, n), ENTRYPOINT_SENTINEL)
+    leafAddr = dr.zeros(Int32, n)       # parked leaves: < 0 holds one
+    leafAddr2 = dr.zeros(Int32, n)
+    curLeaf = dr.zeros(Int32, n)
     triAddr = dr.zeros(Int32, n)
     stackPtr = dr.zeros(UInt32, n)
     stack = dr.alloc_local(Int32, stack_size)
     stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, n)
+    nInner = dr.zeros(UInt32, n)
+    nLeaves = dr.zeros(UInt32, n)
+    nTris = dr.zeros(UInt32, n)
+    nIter = dr.zeros(UInt32, n)
 
-    while nodeAddr != ENTRYPOINT_SENTINEL:
+    while (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0):
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
             addr = UInt32(nodeAddr)
@@ -61,28 +78,69 @@ def trace_while_while(nodes, tris, o, d, tmin, tmax, active, any_hit: bool, int_
                 nodeAddr = dr.select(traverseChild0, child0, child1)
                 if traverseChild0 & traverseChild1:
                     swap = c1min < c0min
-                    far = dr.select(swap, child0, child1)
                     nodeAddr = dr.select(swap, child1, child0)
                     stackPtr += 1
-                    stack[stackPtr] = far
-        triAddr = ~nodeAddr
+                    stack[stackPtr] = dr.select(swap, child0, child1)
+            if postpone >= 1:
+                if (nodeAddr < 0) & (leafAddr >= 0):
+                    leafAddr = nodeAddr
+                    nodeAddr = stack[stackPtr]
+                    stackPtr -= 1
+            if postpone >= 2:
+                if (nodeAddr < 0) & (leafAddr2 >= 0):
+                    leafAddr2 = nodeAddr
+                    nodeAddr = stack[stackPtr]
+                    stackPtr -= 1
+            if stats:
+                nInner += 1
+                nIter += 1
 
-        # Leaves: test triangles until the terminator, then pop; a popped leaf goes on here.
-        while nodeAddr < 0:
-            slot = UInt32(triAddr)
-            w0 = dr.gather(Array4f, tris, slot)
-            if dr.reinterpret_array(UInt32, w0.x) == TERMINATOR_BITS:
-                nodeAddr = stack[stackPtr]
-                stackPtr -= 1
-                triAddr = ~nodeAddr
+        # Leaves: the parked ones first, then the one in nodeAddr and any popped after it.
+        curLeaf = dr.zeros(Int32, n)
+        if leafAddr < 0:
+            curLeaf = leafAddr
+            leafAddr = leafAddr2
+            leafAddr2 = Int32(0)
+        elif nodeAddr < 0:
+            curLeaf = nodeAddr
+            nodeAddr = stack[stackPtr]
+            stackPtr -= 1
+        triAddr = ~curLeaf
+        if stats:
+            nLeaves += dr.select(curLeaf < 0, 1, 0)
+
+        while curLeaf < 0:
+            terminator, hit, tt = test_slot(triangle_test, tris, verts, UInt32(triAddr), o, d,
+                                            tmin, hitT, setup)
+            if stats:
+                nTris += dr.select(terminator, 0, 1)
+                nIter += 1
+            if hit:
+                hitT = tt
+                hitAddr = triAddr
+                if any_hit:
+                    nodeAddr = Int32(ENTRYPOINT_SENTINEL)
+                    leafAddr = Int32(0)
+                    leafAddr2 = Int32(0)
+                    terminator = hit
+            if terminator:
+                curLeaf = Int32(0)
+                if leafAddr < 0:
+                    curLeaf = leafAddr
+                    leafAddr = leafAddr2
+                    leafAddr2 = Int32(0)
+                elif nodeAddr < 0:
+                    curLeaf = nodeAddr
+                    nodeAddr = stack[stackPtr]
+                    stackPtr -= 1
+                triAddr = ~curLeaf
+                if stats:
+                    nLeaves += dr.select(curLeaf < 0, 1, 0)
             else:
-                w1 = dr.gather(Array4f, tris, slot + 1)
-                w2 = dr.gather(Array4f, tris, slot + 2)
-                hit, tt, _, _ = intersect_woop(w0, w1, w2, o, d, tmin, hitT)
-                if hit:
-                    hitT = tt
-                    hitAddr = triAddr
-                    if any_hit:
-                        nodeAddr = Int32(ENTRYPOINT_SENTINEL)
                 triAddr += 3
-    return hitT, hitAddr
+
+    counters = None
+    if stats:
+        counters = {"inner_nodes": nInner, "leaves": nLeaves, "triangle_tests": nTris,
+                    "iterations": nIter}
+    return hitT, hitAddr, counters

@@ -2,7 +2,8 @@
 the benchmark and the command line.
 
 Import after ``mi.set_variant(...)``; ``use_variant()`` points the kernels at the
-backend of the active variant (call it again after changing the variant).
+backend of the active variant and registers the integrator "traversal" for it (call it,
+or ``register()``, again after changing the variant).
 """
 
 from __future__ import annotations
@@ -29,7 +30,16 @@ def use_variant(variant: str | None = None) -> str:
         mi.set_variant("llvm_ad_rgb")
         current = "llvm_ad_rgb"
     dk.set_backend("cuda" if current.startswith("cuda") else "llvm", ad="_ad_" in current)
+    if current in SUPPORTED_VARIANTS:
+        register()
     return current
+
+
+def register() -> None:
+    """Register the integrator "traversal" for the active variant; call again after
+    ``mi.set_variant`` (``use_variant`` does this, and so does ``import plugin``)."""
+    from .integrator import register as _register
+    _register()
 
 
 if mi.variant() is not None and mi.variant() in SUPPORTED_VARIANTS:

@@ -45,6 +45,7 @@ class BenchOptions:
     ao_radius: float | None = None      # None: the scene manifest's, else a default
     skip_unsupported: bool = False
     overrides: dict = field(default_factory=dict)   # flag overrides applied to every config
+    stats: bool = True                  # per-ray work counters from one extra untimed launch
 
 
 class _NullProgress:
@@ -83,8 +84,17 @@ def _time_ours(accel, batches, cfg, any_hit, opts):
             results.append(out)
         if rep >= opts.warmup:
             samples.append(total)
-    hits = [finish_hits(accel, p[0], p[1], *r).numpy() for p, r in zip(prepared, results)]
-    return median_ms(samples), hits
+    hits = [finish_hits(accel, p[0], p[1], r[0], r[1]).numpy() for p, r in zip(prepared, results)]
+    counters = None
+    if opts.stats:     # one more, untimed launch with the counters compiled in
+        sums = {}
+        for p in prepared:
+            _, _, c = launch(accel, p, cfg, any_hit, stats=True)
+            for k, v in c.items():
+                sums[k] = sums.get(k, 0) + int(dr.sum(dr.uint64_array_t(type(v))(v))[0])
+        n = sum(len(p[4]) for p in prepared)
+        counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
+    return median_ms(samples), hits, counters
 
 
 def _time_mitsuba(scene, batches, any_hit, coherent, opts):
@@ -160,7 +170,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
                 mi_np.append({"hit": np.array(valid), "tri": np.array(gid), "t": np.array(t)})
         for name, cfg in configs:
             progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
-            ms, hits = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
+            ms, hits, counters = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
             agree = Agreement()
             for h, m in zip(hits, mi_np):
                 if any_hit:
@@ -180,5 +190,6 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
                 "ao_radius": ao_radius if ray_type == "ao" else None,
                 "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
                 "bytes_per_triangle": accel_for(cfg).bytes_per_triangle(),
+                "stats": counters,
             })
     return rows

@@ -68,15 +68,21 @@ def unexplained_mismatches(o, d, tmin, tmax, vertices, faces, hit, tri, t):
     that neither a tie in t nor a near-edge crossing explains."""
     bt, bi, bm = brute_force(o, d, tmin, tmax, vertices, faces)
     ours = np.where(hit, np.asarray(tri, np.int64), -1)
+    # float32 positions carry an absolute error of a few ulps of the scene's extent
+    scale = float(np.max(np.abs(vertices))) if len(vertices) else 1.0
+    t_abs = 1e-6 * (scale + np.max(np.abs(o), axis=1)) / np.maximum(np.linalg.norm(d, axis=1), 1e-30)
+    tol = lambda k, ref: T_REL * abs(ref) + t_abs[k]
+    with np.errstate(invalid="ignore"):
+        t_off = (ours >= 0) & ~(np.abs(t - bt) <= T_REL * np.abs(bt) + t_abs)
     bad = []
-    for k in np.flatnonzero((ours != bi) | ((ours >= 0) & (np.abs(t - bt) > T_REL * np.abs(bt) + 1e-30))):
+    for k in np.flatnonzero((ours != bi) | t_off):
         if ours[k] >= 0:
             ot, om = hit_margin(o[k:k + 1], d[k:k + 1], ours[k:k + 1], vertices, faces)
-            real = om[0] > -EDGE and abs(ot[0] - t[k]) <= T_REL * abs(ot[0]) + 1e-30
+            real = om[0] > -EDGE and abs(ot[0] - t[k]) <= tol(k, ot[0])
             if bi[k] < 0:
                 ok = real and om[0] < EDGE
             else:
-                tie = abs(t[k] - bt[k]) <= T_REL * abs(bt[k])
+                tie = abs(t[k] - bt[k]) <= tol(k, bt[k])
                 ok = real and (tie or bm[k] < EDGE or om[0] < EDGE)
         else:
             ok = bm[k] < EDGE

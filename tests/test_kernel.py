@@ -9,7 +9,23 @@ import pytest
 import drjit_kernels as dk
 from oracle import EDGE, brute_force, unexplained_mismatches
 
-CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True)]
+def _configs():
+    """Every implemented value of every flag, in a broad sample of combinations."""
+    out = []
+    for loop, postpone, test, imm in itertools.product(
+            ("while_while", "if_if"), (0, 1, 2), ("woop", "moller_trumbore", "watertight"),
+            (False, True)):
+        if loop == "if_if" and postpone:
+            continue
+        out.append(dk.TraversalConfig(loop=loop, postpone=postpone, triangle_test=test,
+                                      int_minmax=imm))
+    return out
+
+
+ALL_CONFIGS = _configs()
+CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
+           dk.TraversalConfig(loop="if_if", triangle_test="watertight"),
+           dk.TraversalConfig(postpone=2, triangle_test="moller_trumbore", int_minmax=True)]
 
 
 def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
@@ -53,6 +69,13 @@ def check(v, f, o, d, tmin, tmax, cfg):
     assert all(bm[k] < EDGE or h["hit"][k] == a["hit"][k] for k in differ), differ[:5]
     assert np.array_equal(a["hit"], h["hit"]), "any hit and closest hit disagree on occlusion"
     return h, bi
+
+
+@pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.loop}-p{c.postpone}-{c.triangle_test}-imm{int(c.int_minmax)}")
+def test_every_flag_combination(cfg):
+    v, f = soup(5)
+    o, d = rays(5, 2000, v)
+    check(v, f, o, d, 0.0, np.inf, cfg)
 
 
 @pytest.mark.parametrize("seed,cfg", list(itertools.product(range(3), CONFIGS)))
@@ -126,3 +149,47 @@ def test_stack_too_small_is_an_error_at_pack_time():
     bvh = dk.build(v, f, cache=False)
     with pytest.raises(ValueError, match="stack"):
         dk.pack(bvh, stack_size=bvh.depth)
+
+
+def _kernel_ir(acc, rays, cfg, stats=False):
+    import drjit as dr
+    from drjit_kernels.trace import launch, prepare_rays
+    p = prepare_rays(rays)
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        dr.kernel_history()
+        launch(acc, p, cfg, False, stats)
+        h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    assert len(h) == 1, "launch() must be exactly one kernel"
+    return h[0]["ir"].getvalue() if hasattr(h[0]["ir"], "getvalue") else str(h[0]["ir"])
+
+
+def test_each_flag_changes_the_kernel_and_stats_are_free_when_off():
+    v, f = soup(3, m=100)
+    o, d = rays(3, 256, v)
+    acc = dk.pack(dk.build(v, f, cache=False))
+    r = dk.Rays.from_numpy(o, d)
+    base = dk.TraversalConfig()
+    ir = _kernel_ir(acc, r, base)
+    for change in ({"loop": "if_if"}, {"postpone": 1}, {"postpone": 2}, {"int_minmax": True},
+                   {"triangle_test": "moller_trumbore"}, {"triangle_test": "watertight"},
+                   {"stack_size": 32}):
+        assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
+    assert _kernel_ir(acc, r, base, stats=True) != ir
+    assert _kernel_ir(acc, r, base) == ir
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3])
+def test_stats_counters(cfg):
+    v, f = soup(8)
+    o, d = rays(8, 2000, v)
+    acc = dk.pack(dk.build(v, f, cache=False))
+    plain = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg).numpy()
+    h = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg, stats=True)
+    s = {k: np.array(x) for k, x in h.stats.items()}
+    hit = np.array(h.hit)
+    assert np.array_equal(hit, plain["hit"]) and np.array_equal(np.array(h.tri), plain["tri"])
+    assert (s["inner_nodes"] >= 1).all()                 # every valid ray visits the root
+    assert (s["triangle_tests"][hit] >= 1).all() and (s["leaves"][hit] >= 1).all()
+    assert (s["triangle_tests"] <= 8 * s["leaves"]).all()  # leaves hold at most 8 triangles
+    assert (s["iterations"] >= s["inner_nodes"]).all()
+    assert s["inner_nodes"].max() < acc.n_nodes + 1

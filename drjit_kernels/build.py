@@ -1,0 +1,91 @@
+"""Public BVH build entry: validate the mesh, pick a builder, go through the disk cache."""
+
+from __future__ import annotations
+
+import inspect
+import operator
+import warnings
+from time import perf_counter
+
+import numpy as np
+
+from . import build_cache
+from .build_sah import build_sah
+from .bvh import BVH
+
+BUILDERS = {"sah": build_sah}
+"""Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
+
+
+def validate_mesh(vertices, faces):
+    """The mesh as contiguous float32 (V, 3) vertices and uint32 (M, 3) faces.
+
+    Raises ValueError naming the offending array, its shape and dtype, and
+    what was expected.
+    """
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3 or v.dtype.kind not in "iuf":
+        raise ValueError(f"vertices must be a (V, 3) array of real numbers convertible to float32; "
+                         f"got shape {v.shape}, dtype {v.dtype}")
+    f = np.asarray(faces)
+    if f.size == 0 and f.shape in ((0,), (0, 3)):
+        f = f.reshape(0, 3).astype(np.uint32)
+    if f.ndim != 2 or f.shape[1] != 3 or f.dtype.kind not in "iu":
+        raise ValueError(f"faces must be a (M, 3) integer array of vertex indices; "
+                         f"got shape {f.shape}, dtype {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
+        raise ValueError(f"faces (shape {f.shape}, dtype {f.dtype}) must index vertices 0..{v.shape[0] - 1}; "
+                         f"found indices {f.min()}..{f.max()}")
+    return (np.ascontiguousarray(v, dtype=np.float32),
+            np.ascontiguousarray(f, dtype=np.uint32 if v.shape[0] <= 2 ** 32 else np.int64))
+
+
+def resolve_options(builder: str, options: dict) -> dict:
+    """All of ``builder``'s options, defaults filled in and types normalised, so equal builds share a cache key."""
+    params = inspect.signature(BUILDERS[builder]).parameters
+    defaults = {name: p.default for name, p in params.items()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "progress"}
+    unknown = sorted(set(options) - set(defaults))
+    if unknown:
+        raise TypeError(f"unknown option(s) {', '.join(unknown)} for builder {builder!r}; "
+                        f"valid options: {', '.join(defaults)}")
+    resolved = {}
+    for name, default in defaults.items():
+        value = options.get(name, default)
+        if isinstance(default, int) and not isinstance(default, bool):
+            value = operator.index(value)
+        elif isinstance(default, float):
+            value = float(value)
+        resolved[name] = value
+    return resolved
+
+
+def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress=None, **options) -> BVH:
+    """Build (or load from the disk cache) a BVH over triangles ``faces`` of ``vertices``.
+
+    ``builder`` names an entry of BUILDERS; ``options`` go to it. With
+    ``cache`` the result is looked up by a hash of the mesh, builder and
+    options, and stored after a build; a cached BVH has ``cached=True`` and
+    ``build_seconds`` equal to the time taken to find and load it.
+    """
+    t0 = perf_counter()
+    if builder not in BUILDERS:
+        raise ValueError(f"unknown builder {builder!r}; valid builders: {', '.join(sorted(BUILDERS))}")
+    vertices, faces = validate_mesh(vertices, faces)
+    options = resolve_options(builder, options)
+    key = build_cache.cache_key(vertices, faces, builder, options) if cache else None
+    if key is not None:
+        bvh = build_cache.load(key)
+        if bvh is not None:
+            bvh.build_seconds = perf_counter() - t0
+            if progress is not None:
+                progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
+            return bvh
+    bvh = BUILDERS[builder](vertices, faces, progress=progress, **options)
+    if key is not None:
+        try:
+            build_cache.store(key, bvh)
+        except OSError as exc:
+            warnings.warn(f"could not write the BVH cache ({exc}); continuing without it", RuntimeWarning,
+                          stacklevel=2)
+    return bvh

@@ -1,0 +1,35 @@
+"""One triangle slot of a leaf: the terminator check and the chosen ray-triangle test."""
+
+from __future__ import annotations
+
+import drjit as dr
+
+from .backend import backend
+from .triangle_moller_trumbore import intersect_moller_trumbore
+from .triangle_watertight import intersect_watertight, watertight_setup
+from .triangle_woop import intersect_woop
+from .woop import TERMINATOR_BITS
+
+
+def ray_setup(test: str, d):
+    """Per-ray constants a test precomputes once (the watertight shear), or None."""
+    return watertight_setup(d) if test == "watertight" else None
+
+
+def test_slot(test: str, accel_tris, accel_verts, slot, o, d, tmin, hitT, setup):
+    """(terminator, hit, t) for the record at float4 ``slot``."""
+    Array4f, Array3f, UInt32 = backend().Array4f, backend().Array3f, backend().UInt32
+    buf = accel_tris if test == "woop" else accel_verts
+    r0 = dr.gather(Array4f, buf, slot)
+    terminator = dr.reinterpret_array(UInt32, r0.x) == TERMINATOR_BITS
+    r1 = dr.gather(Array4f, buf, slot + 1, ~terminator)
+    r2 = dr.gather(Array4f, buf, slot + 2, ~terminator)
+    if test == "woop":
+        hit, t, _, _ = intersect_woop(r0, r1, r2, o, d, tmin, hitT)
+    else:
+        v0, v1, v2 = (Array3f(r.x, r.y, r.z) for r in (r0, r1, r2))
+        if test == "moller_trumbore":
+            hit, t = intersect_moller_trumbore(v0, v1, v2, o, d, tmin, hitT)
+        else:
+            hit, t = intersect_watertight(v0, v1, v2, o, setup, tmin, hitT)
+    return terminator, hit & ~terminator, t

@@ -1,0 +1,498 @@
+"""BVH builder tests: tree invariants, awkward inputs, SAH quality, determinism, cache, validation."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drjit_kernels import build_cache
+from drjit_kernels.build import build
+from drjit_kernels.build_sah import build_sah
+from drjit_kernels.bvh import BVH, sah_cost
+
+ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")
+
+
+def random_soup(n, seed=0, size=0.05):
+    """n independent small triangles scattered in the unit cube."""
+    rng = np.random.default_rng(seed)
+    centres = rng.random((n, 1, 3))
+    v = (centres + (rng.random((n, 3, 3)) - 0.5) * size).astype(np.float32).reshape(-1, 3)
+    return v, np.arange(3 * n, dtype=np.uint32).reshape(-1, 3)
+
+
+def random_mesh(n_vertices, n_faces, seed=0, grid=None):
+    """Faces over shared vertices; with ``grid`` coordinates snap to few values (many degenerates)."""
+    rng = np.random.default_rng(seed)
+    v = rng.random((n_vertices, 3))
+    if grid:
+        v = np.round(v * grid) / grid
+    return v.astype(np.float32), rng.integers(0, n_vertices, (n_faces, 3)).astype(np.uint32)
+
+
+def node_depths(bvh):
+    depth = np.zeros(bvh.n_nodes, np.int64)
+    for i in np.flatnonzero(bvh.left >= 0):  # children always have larger ids than their parent
+        depth[bvh.left[i]] = depth[bvh.right[i]] = depth[i] + 1
+    return depth
+
+
+def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
+    """Assert every structural invariant of a built BVH over this mesh."""
+    n = bvh.n_nodes
+    assert bvh.lo.shape == bvh.hi.shape == (n, 3) and bvh.lo.dtype == bvh.hi.dtype == np.float32
+    for name in ("left", "right", "first", "count"):
+        assert getattr(bvh, name).shape == (n,) and getattr(bvh, name).dtype == np.int32
+    assert bvh.prim_index.dtype == np.uint32
+    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all()
+    assert (bvh.lo <= bvh.hi).all()
+
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces, np.int64)
+    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    assert bvh.n_triangles == len(f)
+    assert bvh.excluded == int((~finite).sum())
+    # Every kept triangle exactly once, no excluded one.
+    assert np.array_equal(np.sort(bvh.prim_index), np.flatnonzero(finite))
+
+    inner = bvh.left >= 0
+    leaves = np.flatnonzero(~inner)
+    assert (bvh.right[inner] >= 0).all() and (bvh.right[~inner] == -1).all()
+    assert (bvh.count[inner] == 0).all() and (bvh.first[inner] == 0).all()
+    assert (bvh.count[leaves] <= max_leaf_size).all()
+    if finite.any():
+        assert (bvh.count[leaves] >= 1).all()
+    # A tree rooted at 0: each other node is the child of exactly one node with a smaller id.
+    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
+    parents = np.concatenate([np.flatnonzero(inner)] * 2)
+    assert np.array_equal(np.sort(children), np.arange(1, n))
+    assert (children > parents).all()
+    # Leaf ranges tile prim_index.
+    order = np.argsort(bvh.first[leaves], kind="stable")
+    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
+    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
+    assert counts.sum() == len(bvh.prim_index)
+
+    # Boxes: inner = union of children; leaf = exact vertex bounds of its triangles.
+    l, r = bvh.left[inner], bvh.right[inner]
+    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
+    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    if len(bvh.prim_index):
+        corners = v[f[bvh.prim_index]]
+        owner = np.repeat(leaves[order], counts)
+        llo = np.full((n, 3), np.inf, np.float32)
+        lhi = np.full((n, 3), -np.inf, np.float32)
+        np.minimum.at(llo, owner, corners.min(axis=1))
+        np.maximum.at(lhi, owner, corners.max(axis=1))
+        assert np.array_equal(llo[leaves], bvh.lo[leaves])
+        assert np.array_equal(lhi[leaves], bvh.hi[leaves])
+    else:
+        assert n == 1 and (bvh.lo == 0).all() and (bvh.hi == 0).all()
+
+    depth = node_depths(bvh)
+    assert bvh.depth == depth.max() <= max_depth
+    assert np.isfinite(bvh.sah_cost)
+    assert bvh.sah_cost == pytest.approx(sah_cost(bvh, bvh.options.get("node_cost", 1.0),
+                                                  bvh.options.get("triangle_cost", 1.0)))
+
+
+def median_split_bvh(vertices, faces, max_leaf_size=8):
+    """The oracle: object-median splits on the widest centroid axis, leaves of <= max_leaf_size."""
+    corners = vertices[faces.astype(np.int64)]
+    tlo, thi = corners.min(axis=1), corners.max(axis=1)
+    centroid = (tlo + thi) / 2
+    lo, hi, left, right, first, count, prims = [], [], [], [], [], [], []
+
+    def node(ids):
+        i = len(lo)
+        lo.append(tlo[ids].min(axis=0)); hi.append(thi[ids].max(axis=0))
+        left.append(-1); right.append(-1); first.append(0); count.append(0)
+        if len(ids) <= max_leaf_size:
+            first[i], count[i] = len(prims), len(ids)
+            prims.extend(ids)
+            return i
+        c = centroid[ids]
+        axis = np.argmax(c.max(axis=0) - c.min(axis=0))
+        ids = ids[np.argsort(c[:, axis], kind="stable")]
+        left[i] = node(ids[:len(ids) // 2])
+        right[i] = node(ids[len(ids) // 2:])
+        return i
+
+    node(np.arange(len(faces)))
+    bvh = BVH(lo=np.array(lo, np.float32), hi=np.array(hi, np.float32), left=np.array(left, np.int32),
+              right=np.array(right, np.int32), first=np.array(first, np.int32), count=np.array(count, np.int32),
+              prim_index=np.array(prims, np.uint32), n_triangles=len(faces))
+    bvh.sah_cost = sah_cost(bvh)
+    return bvh
+
+
+# --- tree invariants ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 9, 100, 3000])
+def test_random_soup_is_valid(n):
+    v, f = random_soup(n, seed=n)
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    assert bvh.builder == "sah" and not bvh.cached and bvh.build_seconds > 0
+    assert bvh.options == dict(max_leaf_size=8, bins=32, max_depth=64, node_cost=1.0, triangle_cost=1.0)
+
+
+def test_shared_vertex_mesh_is_valid():
+    v, f = random_mesh(500, 4000, seed=3)
+    check_tree(build_sah(v, f), v, f)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n_vertices=st.integers(1, 60), n_faces=st.integers(0, 300), seed=st.integers(0, 2 ** 32 - 1),
+       grid=st.sampled_from([None, 1, 2, 4]), max_leaf_size=st.integers(1, 8), bins=st.integers(2, 40),
+       node_cost=st.sampled_from([0.0, 1.0, 3.0]), triangle_cost=st.sampled_from([0.5, 1.0, 2.0]),
+       max_depth=st.sampled_from([0, 1, 2, 3, 4, 5, 6, 64]))
+def test_random_meshes_are_valid(n_vertices, n_faces, seed, grid, max_leaf_size, bins, node_cost, triangle_cost,
+                                 max_depth):
+    v, f = random_mesh(n_vertices, n_faces, seed, grid)
+    options = dict(max_leaf_size=max_leaf_size, bins=bins, node_cost=node_cost, triangle_cost=triangle_cost,
+                   max_depth=max_depth)
+    if n_faces > max_leaf_size * 2 ** max_depth:
+        with pytest.raises(ValueError, match="max_depth"):
+            build_sah(v, f, **options)
+        return
+    check_tree(build_sah(v, f, **options), v, f, max_leaf_size=max_leaf_size, max_depth=max_depth)
+
+
+@pytest.mark.parametrize("max_leaf_size", [1, 2, 8])
+def test_leaf_size_limit(max_leaf_size):
+    v, f = random_soup(500, seed=4, size=2.0)  # large overlapping triangles: SAH would like big leaves
+    bvh = build_sah(v, f, max_leaf_size=max_leaf_size)
+    check_tree(bvh, v, f, max_leaf_size=max_leaf_size)
+
+
+def test_one_triangle_per_leaf_when_costless_to_split():
+    v, f = random_soup(200, seed=5)
+    bvh = build_sah(v, f, node_cost=0.0)
+    check_tree(bvh, v, f)
+
+
+# --- awkward input ---------------------------------------------------------------------------
+
+
+def test_degenerate_triangles():
+    v, f = random_soup(300, seed=6)
+    f = f.copy()
+    f[::3, 1] = f[::3, 0]                      # repeated vertex
+    f[1::3, :] = f[1::3, :1]                   # a point
+    line = np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2]], np.float32) * 0.1
+    v = np.concatenate([v, line])
+    f = np.concatenate([f, [[len(v) - 3, len(v) - 2, len(v) - 1]]]).astype(np.uint32)  # collinear
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+
+
+def test_all_triangles_degenerate_and_coincident():
+    v = np.zeros((3, 3), np.float32)
+    f = np.zeros((50, 3), np.uint32)
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    assert bvh.sah_cost == pytest.approx(1 + 50)  # zero root area: the flat fallback of sah_cost
+
+
+def test_identical_triangles_terminate():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    f = np.zeros((1000, 3), np.uint32) + np.array([0, 1, 2], np.uint32)
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    assert bvh.count.max() == 8 and bvh.depth <= 8
+
+
+def test_collinear_scene_terminates():
+    t = np.linspace(0, 1, 3 * 400, dtype=np.float32)
+    v = np.stack([t, t, t], axis=1)
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    check_tree(build_sah(v, f), v, f)
+
+
+def test_zero_triangles():
+    for v in (np.zeros((0, 3), np.float32), np.ones((4, 3), np.float32)):
+        f = np.zeros((0, 3), np.uint32)
+        bvh = build_sah(v, f)
+        check_tree(bvh, v, f)
+        assert bvh.n_nodes == 1 and bvh.count[0] == 0 and bvh.left[0] == -1 and bvh.excluded == 0
+        assert len(bvh.prim_index) == 0 and bvh.depth == 0 and np.isfinite(bvh.sah_cost)
+
+
+def test_non_finite_vertices_are_excluded():
+    v, f = random_soup(200, seed=7)
+    v = v.copy()
+    v[5] = [np.nan, 0, 0]
+    v[30, 1] = np.inf
+    v[31, 2] = -np.inf
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    assert bvh.excluded == 2  # vertices 30 and 31 share triangle 10
+    assert not np.isin([1, 10], bvh.prim_index).any()
+
+
+def test_all_excluded_gives_empty_root():
+    v = np.full((6, 3), np.nan, np.float32)
+    f = np.arange(6, dtype=np.uint32).reshape(2, 3)
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    assert bvh.excluded == 2 and bvh.n_nodes == 1 and bvh.count[0] == 0
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e-8, 1e12, 1e30])
+def test_extreme_scales(scale):
+    v, f = random_soup(500, seed=8)
+    v = (v * np.float32(scale)).astype(np.float32)
+    bvh = build_sah(v, f)
+    check_tree(bvh, v, f)
+    reference = build_sah(random_soup(500, seed=8)[0], f)
+    assert bvh.sah_cost == pytest.approx(reference.sah_cost, rel=0.05)
+
+
+# --- depth limit -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("max_depth", [0, 1, 3, 7])
+def test_depth_limit(max_depth):
+    v, f = random_soup(8 * 2 ** max_depth, seed=9)
+    bvh = build_sah(v, f, max_depth=max_depth)
+    check_tree(bvh, v, f, max_depth=max_depth)
+
+
+def test_depth_limit_with_unbalanced_sah():
+    # Geometric spacing makes SAH peel off one triangle at a time; a tight limit must still hold.
+    x = (2.0 ** -np.arange(300)).astype(np.float32)
+    v = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1).repeat(3, 0)
+    v[1::3, 1] = 1e-3 * x
+    v[2::3, 2] = 1e-3 * x
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    free = build_sah(v, f)
+    bvh = build_sah(v, f, max_depth=9)
+    check_tree(bvh, v, f, max_depth=9)
+    assert free.depth > 9
+
+
+def test_too_many_triangles_for_depth():
+    v, f = random_soup(8 * 2 ** 3 + 1, seed=10)
+    with pytest.raises(ValueError, match="max_depth"):
+        build_sah(v, f, max_depth=3)
+
+
+# --- quality, determinism, progress -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sah_beats_median_split(seed):
+    v, f = random_soup(2000, seed=seed)
+    sah = build_sah(v, f)
+    median = median_split_bvh(v, f)
+    assert sah.sah_cost < median.sah_cost
+
+
+def test_clustered_scene_sah_beats_median_split():
+    rng = np.random.default_rng(11)
+    a, _ = random_soup(1000, seed=12, size=0.01)
+    b, _ = random_soup(200, seed=13, size=0.2)
+    v = np.concatenate([a * 0.1, b + 5]).astype(np.float32)
+    v = v[rng.permutation(len(v) // 3).repeat(3) * 3 + np.tile([0, 1, 2], len(v) // 3)]
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    assert build_sah(v, f).sah_cost < median_split_bvh(v, f).sah_cost
+
+
+def test_deterministic():
+    v, f = random_mesh(2000, 5000, seed=14)
+    a, b = build_sah(v, f), build_sah(v.copy(), f.copy())
+    for name in ARRAYS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+    assert a.sah_cost == b.sah_cost and a.depth == b.depth
+
+
+def test_progress_reports_each_level():
+    v, f = random_soup(1000, seed=15)
+    calls = []
+    bvh = build_sah(v, f, progress=lambda done, total: calls.append((done, total)))
+    assert len(calls) == bvh.depth + 1
+    assert all(total == 1000 for _, total in calls)
+    done = [d for d, _ in calls]
+    assert done == sorted(done) and done[-1] == 1000
+
+
+# --- public entry and cache --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cache_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAVLAB_CACHE", str(tmp_path / "bvh"))
+    return tmp_path / "bvh"
+
+
+def test_build_matches_builder_and_caches(cache_dir):
+    v, f = random_soup(500, seed=16)
+    first = build(v, f)
+    assert not first.cached
+    files = list(cache_dir.glob("*.npz"))
+    assert len(files) == 1 and not list(cache_dir.glob(".*"))  # no temporary left behind
+    second = build(v, f)
+    assert second.cached and second.build_seconds > 0
+    direct = build_sah(v, f)
+    for name in ARRAYS:
+        assert np.array_equal(getattr(first, name), getattr(second, name))
+        assert np.array_equal(getattr(first, name), getattr(direct, name))
+    for name in ("n_triangles", "builder", "options", "sah_cost", "depth", "excluded"):
+        assert getattr(first, name) == getattr(second, name)
+
+
+def test_build_without_cache_writes_nothing(cache_dir):
+    v, f = random_soup(50, seed=17)
+    assert not build(v, f, cache=False).cached
+    assert not cache_dir.exists() or not list(cache_dir.iterdir())
+
+
+def test_build_reports_progress_on_cache_hit(cache_dir):
+    v, f = random_soup(50, seed=18)
+    build(v, f)
+    calls = []
+    build(v, f, progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(50, 50)]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "tamper"])
+def test_corrupt_cache_file_is_rebuilt(cache_dir, damage):
+    v, f = random_soup(300, seed=19)
+    good = build(v, f)
+    (path,) = cache_dir.glob("*.npz")
+    data = path.read_bytes()
+    if damage == "truncate":
+        path.write_bytes(data[:len(data) // 2])
+    elif damage == "garbage":
+        path.write_bytes(os.urandom(len(data)))
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:  # a well-formed file whose content no longer matches its checksum
+        with np.load(path) as z:
+            arrays = dict(z)
+        arrays["lo"] = arrays["lo"] + np.float32(1)
+        with open(path, "wb") as out:
+            np.savez(out, **arrays)
+    with pytest.warns(RuntimeWarning, match=path.name):
+        rebuilt = build(v, f)
+    assert not rebuilt.cached
+    for name in ARRAYS:
+        assert np.array_equal(getattr(good, name), getattr(rebuilt, name))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert build(v, f).cached  # the rebuild replaced the bad file
+
+
+def test_load_missing_key_is_none(cache_dir):
+    assert build_cache.load("0" * 40) is None
+
+
+def test_store_load_round_trip(cache_dir):
+    v, f = random_soup(100, seed=20)
+    bvh = build_sah(v, f)
+    build_cache.store("abc", bvh)
+    loaded = build_cache.load("abc")
+    assert loaded.cached and loaded.options == bvh.options
+    for name in ARRAYS:
+        assert getattr(loaded, name).dtype == getattr(bvh, name).dtype
+        assert np.array_equal(getattr(loaded, name), getattr(bvh, name))
+
+
+def test_file_under_wrong_key_is_rejected(cache_dir):
+    v, f = random_soup(100, seed=21)
+    build_cache.store("aaaa", build_sah(v, f))
+    (cache_dir / "aaaa.npz").rename(cache_dir / "bbbb.npz")
+    with pytest.warns(RuntimeWarning, match="bbbb.npz"):
+        assert build_cache.load("bbbb") is None
+    assert not (cache_dir / "bbbb.npz").exists()
+
+
+def test_default_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.delenv("TRAVLAB_CACHE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert build_cache.cache_dir() == tmp_path / ".cache" / "travlab" / "bvh"
+
+
+def test_cache_key_changes():
+    v, f = random_soup(100, seed=22)
+    opts = dict(max_leaf_size=8, bins=32)
+    key = build_cache.cache_key(v, f, "sah", opts)
+    assert key == build_cache.cache_key(v.copy(), f.copy(), "sah", dict(reversed(list(opts.items()))))
+    v2 = v.copy()
+    v2[0, 0] += 1
+    f2 = f.copy()
+    f2[0] = f2[0, ::-1]
+    others = [build_cache.cache_key(v, f, "sah", dict(opts, max_leaf_size=4)),
+              build_cache.cache_key(v, f, "sah", dict(opts, bins=16)),
+              build_cache.cache_key(v, f, "other", opts),
+              build_cache.cache_key(v2, f, "sah", opts),
+              build_cache.cache_key(v, f2, "sah", opts),
+              build_cache.cache_key(v.reshape(-1)[:297].reshape(-1, 3), f[:99], "sah", opts)]
+    assert len({key, *others}) == 1 + len(others)
+
+
+def test_build_options_share_cache_entry_when_equal(cache_dir):
+    v, f = random_soup(100, seed=23)
+    build(v, f)
+    assert build(v, f, max_leaf_size=8, node_cost=1).cached
+    other = build(v, f, max_leaf_size=2)
+    assert not other.cached and other.options["max_leaf_size"] == 2 and other.count.max() <= 2
+    assert len(list(cache_dir.glob("*.npz"))) == 2
+
+
+def test_build_accepts_lists_and_other_dtypes(cache_dir):
+    v, f = random_soup(20, seed=24)
+    a = build(v.astype(np.float64).tolist(), f.astype(np.int64), cache=False)
+    b = build(v, f, cache=False)
+    for name in ARRAYS:
+        assert np.array_equal(getattr(a, name), getattr(b, name))
+
+
+# --- validation --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("vertices, faces, match", [
+    (np.zeros((4, 2), np.float32), np.zeros((1, 3), np.uint32), r"vertices.*\(4, 2\).*float32"),
+    (np.zeros(12, np.float32), np.zeros((1, 3), np.uint32), r"vertices.*\(12,\)"),
+    (np.array([["a", "b", "c"]] * 3), np.zeros((1, 3), np.uint32), r"vertices.*<U1"),
+    (np.zeros((4, 3), complex), np.zeros((1, 3), np.uint32), r"vertices.*complex"),
+    (np.zeros((4, 3), np.float32), np.zeros((1, 3), np.float32), r"faces.*integer.*\(1, 3\).*float32"),
+    (np.zeros((4, 3), np.float32), np.zeros((1, 4), np.int32), r"faces.*\(1, 4\)"),
+    (np.zeros((4, 3), np.float32), np.array([[0, 1, 4]]), r"faces.*0\.\.3.*0\.\.4"),
+    (np.zeros((4, 3), np.float32), np.array([[0, -1, 2]]), r"faces.*-1\.\.2"),
+    (np.zeros((0, 3), np.float32), np.array([[0, 0, 0]]), r"faces"),
+])
+def test_invalid_input(vertices, faces, match):
+    with pytest.raises(ValueError, match=match):
+        build(vertices, faces, cache=False)
+
+
+def test_unknown_builder():
+    v, f = random_soup(4)
+    with pytest.raises(ValueError, match=r"'nope'.*valid builders: sah"):
+        build(v, f, builder="nope", cache=False)
+
+
+def test_unknown_option():
+    v, f = random_soup(4)
+    with pytest.raises(TypeError, match=r"leaf_size.*valid options: max_leaf_size"):
+        build(v, f, leaf_size=4, cache=False)
+
+
+def test_bad_builder_parameters():
+    v, f = random_soup(4)
+    with pytest.raises(ValueError, match="bins"):
+        build_sah(v, f, bins=1)
+
+
+def test_empty_faces_list(cache_dir):
+    bvh = build(np.zeros((0, 3)), [], cache=False)
+    assert bvh.n_nodes == 1 and bvh.count[0] == 0 and bvh.n_triangles == 0
