@@ -65,8 +65,9 @@ def bin_classes(bins: int) -> np.ndarray:
     """Bin counts on offer: powers of two below ``bins``, then ``bins``.
 
     A node is binned with the smallest class not below half its triangle
-    count, so small nodes are not swept over mostly empty bins; on the test
-    scenes this costs under 0.01 % SAH against 32 bins everywhere.
+    count, so small nodes are not swept over mostly empty bins. On
+    crytek_sponza and lego the SAH cost stays within 0.01 % of 32 bins
+    everywhere, for about half the build time.
     """
     return np.unique(np.minimum(2 ** np.arange(1, max(int(bins - 1).bit_length(), 1) + 1), bins))
 

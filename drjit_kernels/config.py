@@ -100,9 +100,12 @@ FIELDS = tuple(f.name for f in dataclasses.fields(TraversalConfig))
 #: Table 2 of the addendum, as far as this version expresses it (see README).
 PRESETS = {
     "baseline": {},
-    "tesla": {"loop": "while_while", "int_minmax": False},
-    "fermi": {"loop": "while_while", "int_minmax": True},
-    "kepler": {"loop": "while_while", "int_minmax": True},
+    # Tesla: speculative traversal "nearly always useful"; no VMIN/VMAX.
+    "tesla": {"loop": "while_while", "postpone": 1, "int_minmax": False},
+    # Fermi: speculation a small win; VMIN/VMAX "a trivial +10%".
+    "fermi": {"loop": "while_while", "postpone": 1, "int_minmax": True},
+    # Kepler: a one- or two-slot postpone buffer; VMIN/VMAX +5%.
+    "kepler": {"loop": "while_while", "postpone": 2, "int_minmax": True},
 }
 
 
@@ -115,3 +118,39 @@ def resolve_config(spec="baseline", **overrides) -> TraversalConfig:
             raise ValueError(f"unknown traversal preset {spec!r}; valid presets: {', '.join(PRESETS)}")
         base = TraversalConfig(**PRESETS[spec])
     return base.replace(**overrides) if overrides else base
+
+
+def parse_value(name: str, text: str):
+    """A flag value from text, typed as the field (errors name the flag and valid values)."""
+    if name not in FIELDS:
+        raise ValueError(f"unknown traversal flag {name!r}; valid flags: {', '.join(FIELDS)}")
+    lowered = str(text).strip().lower()
+    if name in ("persistent", "int_minmax"):
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{name}={text!r}: valid values are true, false")
+    if name in ("postpone", "stack_size"):
+        try:
+            return int(lowered)
+        except ValueError:
+            raise ValueError(f"{name}={text!r}: expected an integer") from None
+    if name == "fetch_threshold":
+        try:
+            return float(lowered)
+        except ValueError:
+            raise ValueError(f"fetch_threshold={text!r}: expected a number in (0, 1]") from None
+    return lowered
+
+
+def parse_config_spec(spec: str, **overrides) -> TraversalConfig:
+    """``PRESET[:flag=value...]``, e.g. ``kepler:postpone=0:int_minmax=false``."""
+    preset, *changes = spec.split(":")
+    flags = dict(overrides)
+    for change in changes:
+        if "=" not in change:
+            raise ValueError(f"config {spec!r}: expected flag=value after ':', got {change!r}")
+        k, v = change.split("=", 1)
+        flags[k.strip()] = parse_value(k.strip(), v)
+    return resolve_config(preset.strip() or "baseline", **flags)

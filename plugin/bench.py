@@ -16,6 +16,7 @@ import mitsuba as mi
 import numpy as np
 
 import drjit_kernels as dk
+from drjit_kernels.config import parse_config_spec
 from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
                                           sorted_batches)
 from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
@@ -116,7 +117,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
     """Benchmark rows (DESIGN.md's JSON schema) of one resolved scene for every ray type
     and configuration of ``opts``."""
     progress = progress or _NullProgress()
-    configs = [(name, dk.resolve_config(name, **opts.overrides)) for name in opts.configs]
+    configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
 
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)

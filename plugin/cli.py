@@ -48,7 +48,8 @@ def parser() -> argparse.ArgumentParser:
                    help="scene XML, folder or known name (default: the built-in scene)")
     b.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
     b.add_argument("--configs", default="baseline",
-                   help="comma-separated presets (baseline, tesla, fermi, kepler)")
+                   help="comma-separated configs: PRESET[:flag=value...], presets baseline, tesla, "
+                        "fermi, kepler; e.g. kepler,kepler:int_minmax=false")
     b.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
     b.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
     b.add_argument("--spp2", type=_positive_int, default=32, help="secondary rays per primary hit")
@@ -69,28 +70,6 @@ def parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the scenes travlab knows")
     return p
-
-
-def _flag_value(name, text):
-    from drjit_kernels.config import CHOICES
-    lowered = text.lower()
-    if name in ("persistent", "int_minmax"):
-        if lowered in ("1", "true", "yes", "on"):
-            return True
-        if lowered in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"--{name.replace('_', '-')} {text!r}: valid values are true, false")
-    if name in ("postpone", "stack_size"):
-        try:
-            return int(text)
-        except ValueError:
-            raise ValueError(f"--{name.replace('_', '-')} {text!r}: expected an integer") from None
-    if name == "fetch_threshold":
-        try:
-            return float(text)
-        except ValueError:
-            raise ValueError(f"--fetch-threshold {text!r}: expected a number in (0, 1]") from None
-    return text
 
 
 def cmd_scenes(args, console):
@@ -116,15 +95,12 @@ def cmd_bench(args, console):
 
     variant = plugin.use_variant(args.variant)
     cuda = variant.startswith("cuda")
-    overrides = {}
-    for name in __import__("drjit_kernels").FIELDS:
-        value = getattr(args, f"flag_{name}")
-        if value is not None:
-            overrides[name] = _flag_value(name, value)
+    from drjit_kernels.config import FIELDS, parse_config_spec, parse_value
+    overrides = {name: parse_value(name, getattr(args, f"flag_{name}")) for name in FIELDS
+                 if getattr(args, f"flag_{name}") is not None}
     configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
-    import drjit_kernels as dk
-    for name in configs:
-        dk.resolve_config(name, **overrides)          # fail early on bad presets or flags
+    for spec in configs:
+        parse_config_spec(spec, **overrides)          # fail early on bad presets or flags
     opts = BenchOptions(ray_types=args.rays, configs=configs, resolution=args.res, spp2=args.spp2,
                         warmup=args.warmup if args.warmup is not None else (2 if cuda else 1),
                         repeats=args.repeats or (10 if cuda else 3), sort=not args.no_sort,
@@ -147,7 +123,7 @@ def cmd_bench(args, console):
 
 def main(argv=None) -> int:
     from rich.console import Console
-    console = Console(stderr=False)
+    console = Console() if sys.stdout.isatty() else Console(width=160)
     args = parser().parse_args(argv)
     try:
         if args.command == "scenes":

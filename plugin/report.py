@@ -41,14 +41,14 @@ def _pct(x):
 def print_table(console, doc):
     from rich.table import Table
     table = Table(title=f"travlab {doc['travlab_version']} on {doc['device']} ({doc['variant']})")
-    for col, just in (("scene", "left"), ("tris", "right"), ("rays", "left"), ("config", "left"),
-                      ("count", "right"), ("travlab MRays/s", "right"), ("Mitsuba MRays/s", "right"),
-                      ("ratio", "right"), ("hit agree", "right"), ("tri agree", "right"),
-                      ("max rel t err", "right")):
-        table.add_column(col, justify=just)
+    table.caption = "MRays/s: trace kernels only; agreement with Mitsuba on the same rays"
+    for col, just in (("scene", "left"), ("rays", "left"), ("config", "left"), ("count", "right"),
+                      ("ours", "right"), ("Mitsuba", "right"), ("ratio", "right"),
+                      ("hit", "right"), ("tri", "right"), ("t err", "right")):
+        table.add_column(col, justify=just, overflow="fold")
     for r in doc["runs"]:
         ours, theirs = r["mrays_per_s"], r["mitsuba_mrays_per_s"]
-        table.add_row(r["scene"], f"{r['triangles']:,}", r["ray_type"], r["config"], f"{r['rays']:,}",
+        table.add_row(r["scene"], r["ray_type"], r["config"], f"{r['rays']:,}",
                       f"{ours:.1f}" if ours else "-", f"{theirs:.1f}" if theirs else "-",
                       f"{ours / theirs:.2f}x" if ours and theirs else "-",
                       _pct(r["hit_agreement"]), _pct(r["triangle_agreement"]),
