@@ -35,7 +35,8 @@ class TriangleSoup:
 
 
 def _shape_name(shape) -> str:
-    return f"{type(shape).__name__} '{shape.id()}'"
+    kind = shape.class_name() if hasattr(shape, "class_name") else type(shape).__name__
+    return f"{kind} '{shape.id()}'"
 
 
 def load_scene(path, **params) -> mi.Scene:

@@ -1,0 +1,55 @@
+"""The command line: the main job end to end on a small built-in scene, and bad options."""
+
+import json
+
+import pytest
+
+from plugin.cli import main
+
+
+def test_bench_json_schema(tmp_path):
+    out = tmp_path / "r.json"
+    rc = main(["bench", "hall:30k", "--res", "48x32", "--spp2", "2", "--repeats", "1",
+               "--configs", "baseline,kepler:int_minmax=false", "--json", str(out)])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    for key in ("travlab_version", "variant", "device", "runs"):
+        assert key in doc
+    assert doc["variant"] == "llvm_ad_rgb"
+    assert len(doc["runs"]) == 6
+    for r in doc["runs"]:
+        for key in ("scene", "triangles", "ray_type", "config", "flags", "rays", "mrays_per_s",
+                    "mitsuba_mrays_per_s", "hit_agreement", "triangle_agreement",
+                    "max_rel_t_error", "build_seconds"):
+            assert key in r
+        assert r["hit_agreement"] >= 0.999
+    assert doc["runs"][1]["flags"]["int_minmax"] is False
+    assert doc["runs"][1]["flags"]["postpone"] == 2
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["bench", "--configs", "warp9"], "valid presets"),
+    (["bench", "--configs", "kepler:loop=spiral"], "valid values"),
+    (["bench", "--configs", "kepler:wobble=1"], "valid flags"),
+    (["bench", "--configs", "kepler:loop=if_if"], "postpone"),
+    (["bench", "--int-minmax", "maybe"], "true, false"),
+    (["bench", "--variant", "scalar_spectral"], "variant"),
+    (["bench", "no_such_scene_anywhere"], "no_such_scene_anywhere"),
+])
+def test_bad_options_are_clear_errors(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv", [["bench", "--res", "10by10"], ["bench", "--rays", "gamma"],
+                                  ["bench", "--spp2", "0"]])
+def test_bad_arguments_exit_with_usage(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "travlab bench" in capsys.readouterr().err
+
+
+def test_scenes_lists_builtin(capsys):
+    assert main(["scenes"]) == 0
+    assert "hall" in capsys.readouterr().out

@@ -1,0 +1,82 @@
+"""Scene -> triangles, and bad scene input: clear errors, no crash; no triangles, no hits."""
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+
+import plugin  # noqa: E402
+from plugin.bench import BenchOptions, bench_scene  # noqa: E402
+from plugin.scene_triangles import SceneError, load_scene, scene_triangles  # noqa: E402
+from scenes.search import SceneRef  # noqa: E402
+
+plugin.use_variant("llvm_ad_rgb")
+
+SENSOR = """<sensor type="perspective"><float name="fov" value="45"/>
+  <transform name="to_world"><lookat origin="0,0,5" target="0,0,0" up="0,1,0"/></transform>
+  <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="24"/></film>
+</sensor>"""
+
+
+def write(tmp_path, body, name="scene.xml"):
+    p = tmp_path / name
+    p.write_text(f'<scene version="3.0.0">{SENSOR}{body}</scene>')
+    return p
+
+
+def test_mesh_shapes_and_id_table(tmp_path):
+    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}
+        <shape type="cube"><transform name="to_world"><translate x="2"/></transform></shape>
+        <shape type="rectangle"/></scene>""")
+    soup = scene_triangles(scene)
+    assert soup.n_triangles == 12 + 2
+    assert soup.vertices.dtype == np.float32 and soup.faces.dtype == np.uint32
+    assert soup.vertices[:, 0].max() == pytest.approx(3.0)     # world space: the cube moved
+    # every Mitsuba (shape, prim) maps into [0, n) and the ranges do not overlap
+    starts = sorted((first, count) for _, first, count in soup.shapes)
+    assert starts[0][0] == 0 and starts[1][0] == starts[0][1]
+
+
+def test_in_memory_mesh():
+    m = mi.Mesh("tri", 3, 1)
+    params = mi.traverse(m)
+    params["vertex_positions"] = mi.Float([0, 0, 0, 1, 0, 0, 0, 1, 0])
+    params["faces"] = mi.UInt32([0, 1, 2])
+    params.update()
+    scene = mi.load_dict({"type": "scene", "m": m})
+    soup = scene_triangles(scene)
+    assert soup.n_triangles == 1
+
+
+def test_analytic_shape_is_an_error_unless_skipped(tmp_path):
+    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}
+        <shape type="sphere" id="ball"/><shape type="rectangle"/></scene>""")
+    with pytest.raises(SceneError, match="Sphere 'ball'"):
+        scene_triangles(scene)
+    soup = scene_triangles(scene, skip_unsupported=True)
+    assert soup.n_triangles == 2 and soup.skipped == ["Sphere 'ball'"]
+    # Mitsuba's comparison scene must not see the sphere either
+    assert all(s.is_mesh() for s in soup.scene.shapes())
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(SceneError, match="not found"):
+        load_scene(tmp_path / "nope.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene version='3.0.0'><shape type='ply'>")
+    with pytest.raises(SceneError, match="bad.xml"):
+        load_scene(bad)
+    missing_ply = write(tmp_path, '<shape type="ply"><string name="filename" value="gone.ply"/></shape>', "m.xml")
+    with pytest.raises(SceneError, match="m.xml"):
+        load_scene(missing_ply)
+
+
+def test_scene_without_triangles_benchmarks_as_all_misses(tmp_path):
+    path = write(tmp_path, '<emitter type="constant"/>')
+    ref = SceneRef(name="empty", xml_path=path, ao_radius=1.0, triangles=0, source="path")
+    rows = bench_scene(ref, BenchOptions(spp2=2, warmup=0, repeats=1))
+    prim = [r for r in rows if r["ray_type"] == "primary"][0]
+    assert prim["triangles"] == 0 and prim["hits"] == 0 and prim["mitsuba_hits"] == 0
+    assert prim["hit_agreement"] == 1.0
+    assert {r["ray_type"] for r in rows} == {"primary", "ao", "diffuse"}
+    assert all(r["rays"] == 0 for r in rows if r["ray_type"] != "primary")
