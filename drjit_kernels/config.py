@@ -20,12 +20,6 @@ CHOICES = {
     "layout": ("bvh2",),
 }
 
-#: values that are part of the design but not built yet in this version.
-NOT_YET = {
-    "persistent": (True,),
-    "node_fetch": ("texture",),
-    "triangle_fetch": ("texture",),
-}
 
 
 @dataclass(frozen=True)
@@ -35,7 +29,10 @@ class TraversalConfig:
     loop            while_while | if_if: the two loop structures of the 2009 paper.
     postpone        0 | 1 | 2: leaves a lane holds back while it keeps traversing.
     persistent      lanes that take new rays from a global counter.
-    fetch_threshold 0 < x <= 1: dynamic fetch refills once fewer than this share of lanes work.
+    fetch_threshold the Kepler kernel's dynamic-fetch rule (refill once fewer than this share of
+                    a warp's lanes work) needs a warp vote, which Dr.Jit lacks: only 1.0 is
+                    accepted, meaning a persistent lane refills whenever its SIMD packet or
+                    warp comes back to the outer loop (see persistent.py).
     int_minmax      integer min/max on float bit patterns in the slab test (the VMIN/VMAX
                     analogue); exact because tmin is clamped to +0 and origins/boxes carry no -0.0.
     node_fetch      gather | texture: node data through plain gathers or the texture unit.
@@ -47,7 +44,7 @@ class TraversalConfig:
     loop: str = "while_while"
     postpone: int = 0
     persistent: bool = False
-    fetch_threshold: float = 0.6
+    fetch_threshold: float = 1.0
     int_minmax: bool = False
     node_fetch: str = "gather"
     triangle_fetch: str = "gather"
@@ -67,14 +64,16 @@ class TraversalConfig:
             if not ok:
                 raise ValueError(f"TraversalConfig.{name}={value!r} is invalid; "
                                  f"valid values: {', '.join(map(str, valid))}")
-            if value in NOT_YET.get(name, ()) and type(value) is type(valid[0]):
-                raise ValueError(f"TraversalConfig.{name}={value!r} is not implemented in this "
-                                 f"version of travlab; available now: "
-                                 f"{', '.join(str(v) for v in valid if v not in NOT_YET[name])}")
         if not (isinstance(self.fetch_threshold, (int, float)) and not isinstance(self.fetch_threshold, bool)
                 and 0.0 < self.fetch_threshold <= 1.0):
             raise ValueError(f"TraversalConfig.fetch_threshold={self.fetch_threshold!r} is invalid; "
                              "valid values: a number with 0 < x <= 1")
+        if self.fetch_threshold != 1.0:
+            raise ValueError(f"TraversalConfig.fetch_threshold={self.fetch_threshold!r} cannot be "
+                             "built: refilling once fewer than that share of a warp's lanes work "
+                             "needs a warp vote, which Dr.Jit has not; the valid value is 1.0 "
+                             "(a persistent lane refills whenever its packet/warp returns to the "
+                             "outer loop)")
         if self.postpone and self.loop != "while_while":
             raise ValueError(f"TraversalConfig.postpone={self.postpone} needs loop='while_while' "
                              f"(speculative traversal parks leaves between the node and leaf "

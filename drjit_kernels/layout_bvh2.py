@@ -24,6 +24,7 @@ import numpy as np
 
 from .backend import backend, upload
 from .bvh import BVH
+from .fetch import texture_buffer
 from .woop import TERMINATOR_BITS, woopify
 
 
@@ -42,6 +43,22 @@ class Bvh2:
     backend: str
     bvh: BVH
     layout: str = "bvh2"
+    _textures: dict = None
+
+    def sources(self, cfg):
+        """(nodes, tris, verts) as the kernel of ``cfg`` reads them: Float buffers, or
+        TextureBuffers for node_fetch / triangle_fetch = "texture" (made once, on demand)."""
+        def tex(name):
+            if self._textures is None:
+                self._textures = {}
+            if name not in self._textures:
+                buf = getattr(self, name)
+                self._textures[name] = texture_buffer(np.array(buf).reshape(-1, 4))
+            return self._textures[name]
+        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
+        tris = tex("tris") if cfg.triangle_fetch == "texture" and cfg.triangle_test == "woop" else self.tris
+        verts = tex("verts") if cfg.triangle_fetch == "texture" and cfg.triangle_test != "woop" else self.verts
+        return nodes, tris, verts
 
     @property
     def bytes(self) -> dict:

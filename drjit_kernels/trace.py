@@ -5,8 +5,9 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
-from .config import TraversalConfig, resolve_config
+from .config import TraversalConfig, parse_config_spec
 from .layout_bvh2 import Bvh2
+from .persistent import persistent_lanes
 from .rays import Hits, Rays
 from .traverse_if_if import trace_if_if
 from .traverse_while_while import trace_while_while
@@ -49,14 +50,14 @@ def prepare_rays(rays: Rays):
 
 def launch(accel: Bvh2, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
     """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
-    o, d, tmin, tmax, valid = prepared
+    lanes = persistent_lanes(dr.width(prepared[3])) if cfg.persistent else 0
+    nodes, tris, verts = accel.sources(cfg)
     if cfg.loop == "while_while":
-        out = trace_while_while(accel.nodes, accel.tris, accel.verts, o, d, tmin, tmax, valid,
-                                any_hit, cfg.int_minmax, cfg.stack_size, cfg.postpone,
-                                cfg.triangle_test, stats)
+        out = trace_while_while(nodes, tris, verts, prepared, any_hit, cfg.int_minmax,
+                                cfg.stack_size, cfg.postpone, cfg.triangle_test, stats, lanes)
     else:
-        out = trace_if_if(accel.nodes, accel.tris, accel.verts, o, d, tmin, tmax, valid,
-                          any_hit, cfg.int_minmax, cfg.stack_size, cfg.triangle_test, stats)
+        out = trace_if_if(nodes, tris, verts, prepared, any_hit, cfg.int_minmax,
+                          cfg.stack_size, cfg.triangle_test, stats, lanes)
     dr.eval(out)
     return out
 
@@ -70,7 +71,7 @@ def trace(accel: Bvh2, rays: Rays, config: TraversalConfig | str = "baseline",
     UInt32 counters (inner_nodes, leaves, triangle_tests, iterations). Three kernels run:
     ray preparation, the trace kernel (launch) and the hit post-processing.
     """
-    cfg = config if isinstance(config, TraversalConfig) else resolve_config(config)
+    cfg = config if isinstance(config, TraversalConfig) else parse_config_spec(config)
     check_accel(accel, cfg)
     prepared = prepare_rays(rays)
     hitT, hitAddr, counters = launch(accel, prepared, cfg, any_hit, stats)

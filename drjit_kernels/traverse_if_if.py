@@ -2,7 +2,8 @@
 
 One loop; each iteration takes one traversal step if the lane is at an inner node, and
 one ray-triangle test if it is inside a leaf, so lanes in different phases still do
-useful work in the same iteration.
+useful work in the same iteration. With persistent lanes a lane whose ray is done takes
+the next one at the top of any iteration.
 """
 
 from __future__ import annotations
@@ -10,73 +11,87 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
-from .ray_box import intersect_children, inverse_direction
+from .persistent import first_rays, load_ray
 from .syntax import syntax
+from .traversal_step import visit_node
 from .traverse_while_while import ENTRYPOINT_SENTINEL
-from .triangle_test import ray_setup, test_slot
+from .triangle_test import test_slot
 
 
 @syntax
-def trace_if_if(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: bool, int_minmax: bool,
-                stack_size: int, triangle_test: str, stats: bool):
+def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack_size: int,
+                triangle_test: str, stats: bool, lanes: int = 0):
     """(hitT, hitAddr, counters), as trace_while_while."""
     t = backend()
-    Int32, UInt32, Float, Array4f = t.Int32, t.UInt32, t.Float, t.Array4f
-    n = dr.width(tmax)
+    Int32, UInt32, Float = t.Int32, t.UInt32, t.Float
+    n = dr.width(rays[3])
+    persistent = lanes > 0
+    L = lanes if persistent else n
+    zero = dr.zeros(UInt32, L)
+    counter = dr.zeros(UInt32, 1)
+    rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
+                                                                          triangle_test)
 
-    idir = inverse_direction(d)
-    ood = o * idir
-    setup = ray_setup(triangle_test, d)
     hitT = Float(tmax)
-    hitAddr = dr.full(Int32, -1, n)
-    nodeAddr = dr.select(active, dr.zeros(Int32, n), ENTRYPOINT_SENTINEL)
-    curLeaf = dr.zeros(Int32, n)
-    triAddr = dr.zeros(Int32, n)
-    stackPtr = dr.zeros(UInt32, n)
+    hitAddr = dr.full(Int32, -1, L)
+    nodeAddr = dr.select(valid, dr.zeros(Int32, L), ENTRYPOINT_SENTINEL)
+    curLeaf = dr.zeros(Int32, L)
+    triAddr = dr.zeros(Int32, L)
+    stackPtr = dr.zeros(UInt32, L)
     stack = dr.alloc_local(Int32, stack_size)
-    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, n)
-    nInner = dr.zeros(UInt32, n)
-    nLeaves = dr.zeros(UInt32, n)
-    nTris = dr.zeros(UInt32, n)
-    nIter = dr.zeros(UInt32, n)
+    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
+    nInner = dr.zeros(UInt32, L)
+    nLeaves = dr.zeros(UInt32, L)
+    nTris = dr.zeros(UInt32, L)
+    nIter = dr.zeros(UInt32, L)
+    outT = dr.zeros(Float, n if persistent else 1)
+    outAddr = dr.zeros(Int32, n if persistent else 1)
+    outStats = [dr.zeros(UInt32, n if persistent and stats else 1) for _ in range(4)]
 
-    while (nodeAddr != ENTRYPOINT_SENTINEL) | (curLeaf < 0):
-        if (curLeaf >= 0) & (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
-            addr = UInt32(nodeAddr)
-            n0 = dr.gather(Array4f, nodes, addr)
-            n1 = dr.gather(Array4f, nodes, addr + 1)
-            n2 = dr.gather(Array4f, nodes, addr + 2)
-            n3 = dr.gather(Array4f, nodes, addr + 3)
-            c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, idir, ood, tmin, hitT,
-                                                            int_minmax)
-            traverseChild0 = c0max >= c0min
-            traverseChild1 = c1max >= c1min
-            child0 = dr.reinterpret_array(Int32, n3.x)
-            child1 = dr.reinterpret_array(Int32, n3.y)
-            if ~traverseChild0 & ~traverseChild1:
+    while alive:
+        if persistent:
+            if (nodeAddr == ENTRYPOINT_SENTINEL) & (curLeaf >= 0):
+                had = rayIdx < n
+                dr.scatter(outT, hitT, rayIdx, had)
+                dr.scatter(outAddr, hitAddr, rayIdx, had)
+                if stats:
+                    for buf, c in zip(outStats, (nInner, nLeaves, nTris, nIter)):
+                        dr.scatter(buf, c, rayIdx, had)
+                    nInner, nLeaves, nTris, nIter = zero, zero, zero, zero
+                rayIdx = dr.scatter_inc(counter, zero)
+                alive = rayIdx < n
+                o, d, tmin, tmax, valid, idir, ood, setup = load_ray(rays, rayIdx, alive,
+                                                                     triangle_test)
+                hitT = Float(tmax)
+                hitAddr = Int32(-1)
+                stackPtr = UInt32(zero)
+                stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
+                nodeAddr = dr.select(valid, Int32(0), ENTRYPOINT_SENTINEL)
+
+        step = (curLeaf >= 0) & (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL)
+        if step:
+            near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
+                                                  int_minmax)
+            if neither:
                 nodeAddr = stack[stackPtr]
                 stackPtr -= 1
             else:
-                nodeAddr = dr.select(traverseChild0, child0, child1)
-                if traverseChild0 & traverseChild1:
-                    swap = c1min < c0min
-                    nodeAddr = dr.select(swap, child1, child0)
+                nodeAddr = near
+                if both:
                     stackPtr += 1
-                    stack[stackPtr] = dr.select(swap, child0, child1)
-            if stats:
-                nInner += 1
-        if (curLeaf >= 0) & (nodeAddr < 0):
+                    stack[stackPtr] = far
+        enter = (curLeaf >= 0) & (nodeAddr < 0)
+        if enter:
             curLeaf = nodeAddr
-            triAddr = ~curLeaf
+            triAddr = ~nodeAddr
             nodeAddr = stack[stackPtr]
             stackPtr -= 1
-            if stats:
-                nLeaves += 1
-        if curLeaf < 0:
+
+        inLeaf = curLeaf < 0
+        terminator = dr.zeros(t.Bool, L)
+        if inLeaf:
             terminator, hit, tt = test_slot(triangle_test, tris, verts, UInt32(triAddr), o, d,
                                             tmin, hitT, setup)
-            if stats:
-                nTris += dr.select(terminator, 0, 1)
             if hit:
                 hitT = tt
                 hitAddr = triAddr
@@ -88,10 +103,20 @@ def trace_if_if(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: bool, int
             else:
                 triAddr += 3
         if stats:
+            nInner += dr.select(step, 1, 0)
+            nLeaves += dr.select(enter, 1, 0)
+            nTris += dr.select(inLeaf & ~terminator, 1, 0)
             nIter += 1
 
+        if not persistent:
+            alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (curLeaf < 0)
+
     counters = None
-    if stats:
+    if persistent:
+        hitT, hitAddr = outT, outAddr
+        if stats:
+            counters = dict(zip(("inner_nodes", "leaves", "triangle_tests", "iterations"), outStats))
+    elif stats:
         counters = {"inner_nodes": nInner, "leaves": nLeaves, "triangle_tests": nTris,
                     "iterations": nIter}
     return hitT, hitAddr, counters

@@ -9,9 +9,11 @@ Speculative traversal (``postpone`` = 1 or 2): a lane that reaches a leaf parks 
 ``leafAddr`` (``leafAddr2``), pops, and keeps walking inner nodes; it leaves the node loop
 when it meets one leaf more than it can park, or its stack is empty. The CUDA kernels also
 leave the loop as soon as every lane of the warp holds a leaf (``__any``); Dr.Jit has no
-warp vote, so here each lane decides for itself, and the loop runs while any lane of the
-SIMD packet (LLVM) or warp (CUDA) still walks nodes, which is what the hardware does
-with a divergent loop.
+warp vote, so each lane decides for itself, and the loop runs while any lane of the SIMD
+packet (LLVM) or warp (CUDA) still walks nodes, which is what the hardware does with a
+divergent loop.
+
+Persistent lanes (``lanes`` > 0): see persistent.py.
 """
 
 from __future__ import annotations
@@ -19,68 +21,83 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
-from .ray_box import intersect_children, inverse_direction
+from .persistent import first_rays, load_ray
 from .syntax import syntax
-from .triangle_test import ray_setup, test_slot
+from .traversal_step import visit_node
+from .triangle_test import test_slot
 
 #: bottom-of-stack marker of the 2012 kernels; never a valid node or leaf address.
 ENTRYPOINT_SENTINEL = 0x76543210
 
 
 @syntax
-def trace_while_while(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: bool,
-                      int_minmax: bool, stack_size: int, postpone: int, triangle_test: str,
-                      stats: bool):
+def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
+                      stack_size: int, postpone: int, triangle_test: str, stats: bool,
+                      lanes: int = 0):
     """(hitT, hitAddr, counters) per ray: the hit distance, the float4 slot of the hit
     triangle's record (-1 on a miss) and, with ``stats``, per-ray work counters (else
-    None). Rays must be canonical (see trace.canonical_rays); inactive lanes start at
-    the sentinel and report a miss."""
+    None). ``rays`` = (o, d, tmin, tmax, valid), canonical (trace.canonical_rays); invalid
+    rays miss. ``lanes`` > 0: that many persistent lanes share the rays."""
     t = backend()
-    Int32, UInt32, Float, Array4f = t.Int32, t.UInt32, t.Float, t.Array4f
-    n = dr.width(tmax)
+    Int32, UInt32, Float = t.Int32, t.UInt32, t.Float
+    n = dr.width(rays[3])
+    persistent = lanes > 0
+    L = lanes if persistent else n
+    zero = dr.zeros(UInt32, L)
+    counter = dr.zeros(UInt32, 1)
+    rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
+                                                                          triangle_test)
 
-    idir = inverse_direction(d)
-    ood = o * idir
-    setup = ray_setup(triangle_test, d)
     hitT = Float(tmax)
-    hitAddr = dr.full(Int32, -1, n)
-    nodeAddr = dr.select(active, dr.zeros(Int32, n), ENTRYPOINT_SENTINEL)
-    leafAddr = dr.zeros(Int32, n)       # parked leaves: < 0 holds one
-    leafAddr2 = dr.zeros(Int32, n)
-    curLeaf = dr.zeros(Int32, n)
-    triAddr = dr.zeros(Int32, n)
-    stackPtr = dr.zeros(UInt32, n)
+    hitAddr = dr.full(Int32, -1, L)
+    nodeAddr = dr.select(valid, dr.zeros(Int32, L), ENTRYPOINT_SENTINEL)
+    leafAddr = dr.zeros(Int32, L)       # parked leaves: < 0 holds one
+    leafAddr2 = dr.zeros(Int32, L)
+    curLeaf = dr.zeros(Int32, L)
+    triAddr = dr.zeros(Int32, L)
+    stackPtr = dr.zeros(UInt32, L)
     stack = dr.alloc_local(Int32, stack_size)
-    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, n)
-    nInner = dr.zeros(UInt32, n)
-    nLeaves = dr.zeros(UInt32, n)
-    nTris = dr.zeros(UInt32, n)
-    nIter = dr.zeros(UInt32, n)
+    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
+    nInner = dr.zeros(UInt32, L)
+    nLeaves = dr.zeros(UInt32, L)
+    nTris = dr.zeros(UInt32, L)
+    nIter = dr.zeros(UInt32, L)
+    outT = dr.zeros(Float, n if persistent else 1)
+    outAddr = dr.zeros(Int32, n if persistent else 1)
+    outStats = [dr.zeros(UInt32, n if persistent and stats else 1) for _ in range(4)]
 
-    while (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0):
+    while alive:
+        if persistent:
+            if (nodeAddr == ENTRYPOINT_SENTINEL) & (leafAddr >= 0):
+                had = rayIdx < n
+                dr.scatter(outT, hitT, rayIdx, had)
+                dr.scatter(outAddr, hitAddr, rayIdx, had)
+                if stats:
+                    for buf, c in zip(outStats, (nInner, nLeaves, nTris, nIter)):
+                        dr.scatter(buf, c, rayIdx, had)
+                    nInner, nLeaves, nTris, nIter = zero, zero, zero, zero
+                rayIdx = dr.scatter_inc(counter, zero)
+                alive = rayIdx < n
+                o, d, tmin, tmax, valid, idir, ood, setup = load_ray(rays, rayIdx, alive,
+                                                                     triangle_test)
+                hitT = Float(tmax)
+                hitAddr = Int32(-1)
+                stackPtr = UInt32(zero)
+                stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
+                nodeAddr = dr.select(valid, Int32(0), ENTRYPOINT_SENTINEL)
+
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
-            addr = UInt32(nodeAddr)
-            n0 = dr.gather(Array4f, nodes, addr)
-            n1 = dr.gather(Array4f, nodes, addr + 1)
-            n2 = dr.gather(Array4f, nodes, addr + 2)
-            n3 = dr.gather(Array4f, nodes, addr + 3)
-            c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, idir, ood, tmin, hitT,
-                                                            int_minmax)
-            traverseChild0 = c0max >= c0min
-            traverseChild1 = c1max >= c1min
-            child0 = dr.reinterpret_array(Int32, n3.x)
-            child1 = dr.reinterpret_array(Int32, n3.y)
-            if ~traverseChild0 & ~traverseChild1:
+            near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
+                                                  int_minmax)
+            if neither:
                 nodeAddr = stack[stackPtr]
                 stackPtr -= 1
             else:
-                nodeAddr = dr.select(traverseChild0, child0, child1)
-                if traverseChild0 & traverseChild1:
-                    swap = c1min < c0min
-                    nodeAddr = dr.select(swap, child1, child0)
+                nodeAddr = near
+                if both:
                     stackPtr += 1
-                    stack[stackPtr] = dr.select(swap, child0, child1)
+                    stack[stackPtr] = far
             if postpone >= 1:
                 if (nodeAddr < 0) & (leafAddr >= 0):
                     leafAddr = nodeAddr
@@ -96,7 +113,7 @@ def trace_while_while(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: boo
                 nIter += 1
 
         # Leaves: the parked ones first, then the one in nodeAddr and any popped after it.
-        curLeaf = dr.zeros(Int32, n)
+        curLeaf = dr.zeros(Int32, L)
         if leafAddr < 0:
             curLeaf = leafAddr
             leafAddr = leafAddr2
@@ -139,8 +156,15 @@ def trace_while_while(nodes, tris, verts, o, d, tmin, tmax, active, any_hit: boo
             else:
                 triAddr += 3
 
+        if not persistent:
+            alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0)
+
     counters = None
-    if stats:
+    if persistent:
+        hitT, hitAddr = outT, outAddr
+        if stats:
+            counters = dict(zip(("inner_nodes", "leaves", "triangle_tests", "iterations"), outStats))
+    elif stats:
         counters = {"inner_nodes": nInner, "leaves": nLeaves, "triangle_tests": nTris,
                     "iterations": nIter}
     return hitT, hitAddr, counters

@@ -5,6 +5,7 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
+from .fetch import fetch4
 from .triangle_moller_trumbore import intersect_moller_trumbore
 from .triangle_watertight import intersect_watertight, watertight_setup
 from .triangle_woop import intersect_woop
@@ -16,14 +17,14 @@ def ray_setup(test: str, d):
     return watertight_setup(d) if test == "watertight" else None
 
 
-def test_slot(test: str, accel_tris, accel_verts, slot, o, d, tmin, hitT, setup):
-    """(terminator, hit, t) for the record at float4 ``slot``."""
-    Array4f, Array3f, UInt32 = backend().Array4f, backend().Array3f, backend().UInt32
+def test_slot(test: str, accel_tris, accel_verts, slot, o, d, tmin, hitT, setup, active=True):
+    """(terminator, hit, t) for the record at float4 ``slot`` (lanes in ``active`` fetch)."""
+    Array3f, UInt32 = backend().Array3f, backend().UInt32
     buf = accel_tris if test == "woop" else accel_verts
-    r0 = dr.gather(Array4f, buf, slot)
+    r0 = fetch4(buf, slot, active)
     terminator = dr.reinterpret_array(UInt32, r0.x) == TERMINATOR_BITS
-    r1 = dr.gather(Array4f, buf, slot + 1, ~terminator)
-    r2 = dr.gather(Array4f, buf, slot + 2, ~terminator)
+    r1 = fetch4(buf, slot + 1, active & ~terminator)
+    r2 = fetch4(buf, slot + 2, active & ~terminator)
     if test == "woop":
         hit, t, _, _ = intersect_woop(r0, r1, r2, o, d, tmin, hitT)
     else:

@@ -12,20 +12,26 @@ from oracle import EDGE, brute_force, unexplained_mismatches
 def _configs():
     """Every implemented value of every flag, in a broad sample of combinations."""
     out = []
-    for loop, postpone, test, imm in itertools.product(
+    for loop, postpone, test, imm, persistent in itertools.product(
             ("while_while", "if_if"), (0, 1, 2), ("woop", "moller_trumbore", "watertight"),
-            (False, True)):
+            (False, True), (False, True)):
         if loop == "if_if" and postpone:
             continue
         out.append(dk.TraversalConfig(loop=loop, postpone=postpone, triangle_test=test,
-                                      int_minmax=imm))
+                                      int_minmax=imm, persistent=persistent))
+    # the fetch paths, on a sample of the rest
+    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
+        for base in out[i::7]:
+            out.append(base.replace(node_fetch=node, triangle_fetch=tri))
     return out
 
 
 ALL_CONFIGS = _configs()
 CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
-           dk.TraversalConfig(loop="if_if", triangle_test="watertight"),
-           dk.TraversalConfig(postpone=2, triangle_test="moller_trumbore", int_minmax=True)]
+           dk.TraversalConfig(loop="if_if", triangle_test="watertight", persistent=True),
+           dk.TraversalConfig(postpone=2, triangle_test="moller_trumbore", int_minmax=True,
+                              node_fetch="texture"),
+           dk.TraversalConfig(postpone=1, persistent=True, triangle_fetch="texture")]
 
 
 def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
@@ -71,7 +77,8 @@ def check(v, f, o, d, tmin, tmax, cfg):
     return h, bi
 
 
-@pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.loop}-p{c.postpone}-{c.triangle_test}-imm{int(c.int_minmax)}")
+@pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.loop}-p{c.postpone}-{c.triangle_test}"
+                         f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}")
 def test_every_flag_combination(cfg):
     v, f = soup(5)
     o, d = rays(5, 2000, v)
@@ -172,7 +179,8 @@ def test_each_flag_changes_the_kernel_and_stats_are_free_when_off():
     ir = _kernel_ir(acc, r, base)
     for change in ({"loop": "if_if"}, {"postpone": 1}, {"postpone": 2}, {"int_minmax": True},
                    {"triangle_test": "moller_trumbore"}, {"triangle_test": "watertight"},
-                   {"stack_size": 32}):
+                   {"stack_size": 32}, {"persistent": True}, {"node_fetch": "texture"},
+                   {"triangle_fetch": "texture"}):
         assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
     assert _kernel_ir(acc, r, base, stats=True) != ir
     assert _kernel_ir(acc, r, base) == ir

@@ -1,0 +1,55 @@
+"""Where the kernels read node and triangle data from: plain gathers, or the texture unit.
+
+``gather``: one packet load of a float4 (``dr.gather(Array4f, buf, i)``). ``texture``: the
+same float4 through a 2D nearest-filtered float4 texture (a hardware texture on CUDA, as
+the 2012 kernels' ``tex1Dfetch``; on LLVM Dr.Jit evaluates the same lookup in software).
+Texels are laid out row by row in a power-of-two grid, so texel centres are exact in
+float32, and nearest filtering returns each texel's bits unchanged (child indices and the
+leaf terminator are integer bit patterns).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import numpy as np
+
+from .backend import backend
+
+TEXTURE_WIDTH = 4096
+
+
+@dataclass
+class TextureBuffer:
+    """A float4 array held in a 2D texture of TEXTURE_WIDTH x height texels."""
+    texture: object
+    width: int
+    height: int
+    n: int
+
+
+def texture_buffer(array4: np.ndarray) -> TextureBuffer:
+    """(N, 4) float32 -> TextureBuffer on the active backend."""
+    t = backend()
+    n = len(array4)
+    width = min(TEXTURE_WIDTH, 1 << max(0, int(np.ceil(np.log2(max(n, 1))))))
+    height = 1 << max(0, int(np.ceil(np.log2(max(1, -(-n // width))))))
+    grid = np.zeros((height * width, 4), np.float32)
+    grid[:n] = array4
+    tensor = t.TensorXf(grid.reshape(height, width, 4))
+    tex = t.Texture2f(tensor, use_accel=True, filter_mode=dr.FilterMode.Nearest,
+                      wrap_mode=dr.WrapMode.Clamp)
+    return TextureBuffer(tex, width, height, n)
+
+
+def fetch4(source, index, active=True):
+    """The float4 at ``index`` (UInt32) of a Float buffer or a TextureBuffer."""
+    t = backend()
+    if isinstance(source, TextureBuffer):
+        x = t.Float(index & (source.width - 1)) + 0.5
+        y = t.Float(index >> int(np.log2(source.width))) + 0.5
+        r = source.texture.eval(t.Array2f(x * (1.0 / source.width), y * (1.0 / source.height)),
+                                active=active)
+        return t.Array4f(r[0], r[1], r[2], r[3])
+    return dr.gather(t.Array4f, source, index, active)
