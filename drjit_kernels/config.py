@@ -109,12 +109,17 @@ PRESETS = {
 
 
 def resolve_config(spec="baseline", **overrides) -> TraversalConfig:
-    """A TraversalConfig from a preset name (or a TraversalConfig) plus flag overrides."""
+    """A TraversalConfig from a preset name (or a TraversalConfig) plus flag overrides.
+    ``auto`` is the tuned configuration of the active backend and device (tuning.py)."""
     if isinstance(spec, TraversalConfig):
         base = spec
+    elif spec == "auto":
+        from .tuning import auto_flags
+        base = TraversalConfig(**auto_flags()[0])
     else:
         if spec not in PRESETS:
-            raise ValueError(f"unknown traversal preset {spec!r}; valid presets: {', '.join(PRESETS)}")
+            raise ValueError(f"unknown traversal preset {spec!r}; valid presets: "
+                             f"{', '.join(PRESETS)}, auto")
         base = TraversalConfig(**PRESETS[spec])
     return base.replace(**overrides) if overrides else base
 
@@ -153,3 +158,23 @@ def parse_config_spec(spec: str, **overrides) -> TraversalConfig:
         k, v = change.split("=", 1)
         flags[k.strip()] = parse_value(k.strip(), v)
     return resolve_config(preset.strip() or "baseline", **flags)
+
+
+def ablation_specs(base: str = "kepler") -> list[str]:
+    """``base`` and each single-flag change of it that forms a valid config: the rows of
+    a Table 2 for today's hardware."""
+    cfg = resolve_config(base)
+    specs = [base]
+    for name, values in CHOICES.items():
+        for value in values:
+            if value == getattr(cfg, name):
+                continue
+            try:
+                cfg.replace(**{name: value})
+            except ValueError:
+                continue
+            specs.append(f"{base}:{name}={str(value).lower()}")
+    for size in (32, 128):
+        if size != cfg.stack_size:
+            specs.append(f"{base}:stack_size={size}")
+    return specs

@@ -47,6 +47,7 @@ class BenchOptions:
     skip_unsupported: bool = False
     overrides: dict = field(default_factory=dict)   # flag overrides applied to every config
     stats: bool = True                  # per-ray work counters from one extra untimed launch
+    mitsuba: bool = True                # also trace with Mitsuba (False: travlab timings only)
 
 
 class _NullProgress:
@@ -159,9 +160,10 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
         batches = sets[ray_type]
         n_rays = sum(len(b) for b in batches)
         any_hit = ray_type == "ao"
-        progress.stage(f"{ref.name} {ray_type}: Mitsuba ({n_rays:,} rays)")
-        mi_ms, mi_out = _time_mitsuba(soup.scene, batches, any_hit, ray_type == "primary", opts)
-        mi_np = []
+        mi_ms, mi_out, mi_np = 0.0, [], []
+        if opts.mitsuba:
+            progress.stage(f"{ref.name} {ray_type}: Mitsuba ({n_rays:,} rays)")
+            mi_ms, mi_out = _time_mitsuba(soup.scene, batches, any_hit, ray_type == "primary", opts)
         for out in mi_out:
             if any_hit:
                 mi_np.append({"hit": np.array(out)})
@@ -183,11 +185,12 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
                 "rays": n_rays,
                 "mrays_per_s": n_rays / (ms * 1e3) if ms > 0 else None,
                 "mitsuba_mrays_per_s": n_rays / (mi_ms * 1e3) if mi_ms > 0 else None,
-                "kernel_ms": ms, "mitsuba_kernel_ms": mi_ms,
-                "hit_agreement": agree.hit_agreement,
-                "triangle_agreement": None if any_hit else agree.triangle_agreement,
-                "max_rel_t_error": None if any_hit else agree.max_rel_t_error,
-                "hits": agree.ours_hits, "mitsuba_hits": agree.mitsuba_hits,
+                "kernel_ms": ms, "mitsuba_kernel_ms": mi_ms if opts.mitsuba else None,
+                "hit_agreement": agree.hit_agreement if opts.mitsuba else None,
+                "triangle_agreement": None if any_hit or not opts.mitsuba else agree.triangle_agreement,
+                "max_rel_t_error": None if any_hit or not opts.mitsuba else agree.max_rel_t_error,
+                "hits": int(sum(h["hit"].sum() for h in hits)),
+                "mitsuba_hits": agree.mitsuba_hits if opts.mitsuba else None,
                 "ao_radius": ao_radius if ray_type == "ao" else None,
                 "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
                 "bytes_per_triangle": accel_for(cfg).bytes_per_triangle(),

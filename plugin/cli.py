@@ -62,13 +62,27 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
     b.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
+    b.add_argument("--ablate", metavar="BASE", default=None,
+                   help="ablation: BASE and every single-flag change of it (Table 2 today)")
     b.add_argument("--json", metavar="PATH", help="write the results as JSON")
     from drjit_kernels.config import FIELDS
     for name in FIELDS:
         b.add_argument(f"--{name.replace('_', '-')}", dest=f"flag_{name}", default=None,
                        metavar="VALUE", help=f"override TraversalConfig.{name} for every config")
 
+    tn = sub.add_parser("tune", help="search the flag space on this backend and device; "
+                        "store the best configuration for the 'auto' preset")
+    tn.add_argument("scenes", nargs="*", metavar="SCENE", help="scenes to tune on (default: built-in)")
+    tn.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
+    tn.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
+    tn.add_argument("--res", type=_resolution, default=(256, 192), help="WIDTHxHEIGHT (default 256x192)")
+    tn.add_argument("--spp2", type=_positive_int, default=8, help="secondary rays per primary hit")
+    tn.add_argument("--repeats", type=_positive_int, default=None, help="timed runs per measurement")
+    tn.add_argument("--json", metavar="PATH", help="also write every measurement as JSON")
+
     sub.add_parser("scenes", help="list the scenes travlab knows")
+    from plugin import render_cli
+    render_cli.add_parser(sub)
     return p
 
 
@@ -90,7 +104,7 @@ def cmd_bench(args, console):
     import plugin
     from plugin.bench import BenchOptions, bench_scene
     from plugin.progress import BenchProgress
-    from plugin.report import print_table, result_document
+    from plugin.report import print_ablation, print_table, result_document
     from scenes.search import DEFAULT_SCENE, resolve
 
     variant = plugin.use_variant(args.variant)
@@ -99,6 +113,9 @@ def cmd_bench(args, console):
     overrides = {name: parse_value(name, getattr(args, f"flag_{name}")) for name in FIELDS
                  if getattr(args, f"flag_{name}") is not None}
     configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
+    if args.ablate:
+        from drjit_kernels.config import ablation_specs
+        configs = tuple(ablation_specs(args.ablate))
     for spec in configs:
         parse_config_spec(spec, **overrides)          # fail early on bad presets or flags
     opts = BenchOptions(ray_types=args.rays, configs=configs, resolution=args.res, spp2=args.spp2,
@@ -113,9 +130,45 @@ def cmd_bench(args, console):
         for ref in refs:
             rows.extend(bench_scene(ref, opts, progress))
     doc = result_document(rows, variant, opts, started)
+    if args.ablate:
+        doc["ablation_base"] = args.ablate
     print_table(console, doc)
+    if args.ablate:
+        print_ablation(console, doc, args.ablate)
     if args.json:
         from plugin.atomic_file import write_json
+        write_json(args.json, doc)
+        console.print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_tune(args, console):
+    import datetime as _dt
+
+    import plugin
+    from plugin.bench import BenchOptions
+    from plugin.progress import BenchProgress
+    from plugin.report import result_document
+    from plugin.tune import run_tune
+    from scenes.search import DEFAULT_SCENE, resolve
+
+    variant = plugin.use_variant(args.variant)
+    cuda = variant.startswith("cuda")
+    opts = BenchOptions(ray_types=args.rays, resolution=args.res, spp2=args.spp2,
+                        warmup=2 if cuda else 1, repeats=args.repeats or (10 if cuda else 3),
+                        stats=False, mitsuba=False)
+    refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
+    started = _dt.datetime.now(_dt.timezone.utc)
+    with BenchProgress(console) as progress:
+        flags, best, rows, path = run_tune(refs, opts, variant, progress,
+                                           log=lambda m: console.print(m, highlight=False))
+    changed = {k: v for k, v in flags.items() if v != getattr(__import__("drjit_kernels").TraversalConfig(), k)}
+    console.print(f"best: baseline{''.join(f':{k}={v}' for k, v in changed.items())} "
+                  f"({best:.2f} MRays/s geometric mean); stored for 'auto' in {path}")
+    if args.json:
+        from plugin.atomic_file import write_json
+        doc = result_document(rows, variant, opts, started)
+        doc["tuned_flags"] = flags
         write_json(args.json, doc)
         console.print(f"wrote {args.json}")
     return 0
@@ -128,6 +181,11 @@ def main(argv=None) -> int:
     try:
         if args.command == "scenes":
             return cmd_scenes(args, console)
+        if args.command == "tune":
+            return cmd_tune(args, console)
+        if args.command == "render":
+            from plugin import render_cli
+            return render_cli.run(args, console)
         return cmd_bench(args, console)
     except (ValueError, OSError) as e:
         console.print(f"[bold red]travlab: error:[/] {e}", highlight=False)

@@ -9,7 +9,7 @@ from importlib import metadata
 import drjit as dr
 import mitsuba as mi
 
-from .device import device_name
+from drjit_kernels.device import device_name
 
 
 def travlab_version() -> str:
@@ -53,4 +53,23 @@ def print_table(console, doc):
                       f"{ours / theirs:.2f}x" if ours and theirs else "-",
                       _pct(r["hit_agreement"]), _pct(r["triangle_agreement"]),
                       "-" if r["max_rel_t_error"] is None else f"{r['max_rel_t_error']:.1e}")
+    console.print(table)
+
+
+def print_ablation(console, doc, base):
+    """Per scene and ray type: each single-flag change of ``base`` as a speed ratio."""
+    from rich.table import Table
+    runs = doc["runs"]
+    keys = list(dict.fromkeys((r["scene"], r["ray_type"]) for r in runs))
+    table = Table(title=f"ablation of {base}: MRays/s relative to {base} (>1 faster)")
+    table.add_column("change")
+    for scene, ray_type in keys:
+        table.add_column(f"{scene} {ray_type}", justify="right")
+    rate = {(r["scene"], r["ray_type"], r["config"]): r["mrays_per_s"] for r in runs}
+    for spec in dict.fromkeys(r["config"] for r in runs):
+        cells = []
+        for scene, ray_type in keys:
+            b, x = rate.get((scene, ray_type, base)), rate.get((scene, ray_type, spec))
+            cells.append(f"{b:.1f}" if spec == base and b else (f"{x / b:.2f}" if b and x else "-"))
+        table.add_row(spec if spec == base else spec[len(base) + 1:], *cells)
     console.print(table)

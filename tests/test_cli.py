@@ -53,3 +53,22 @@ def test_bad_arguments_exit_with_usage(argv, capsys):
 def test_scenes_lists_builtin(capsys):
     assert main(["scenes"]) == 0
     assert "hall" in capsys.readouterr().out
+
+
+def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
+    import drjit_kernels as dk
+    from drjit_kernels.config import ablation_specs
+    from drjit_kernels.tuning import auto_flags, tuning_file
+    specs = ablation_specs("kepler")
+    assert specs[0] == "kepler" and "kepler:int_minmax=false" in specs
+    assert all(dk.config.parse_config_spec(s) for s in specs)        # every row is valid
+    assert not any("loop=if_if" in s for s in specs)                  # invalid with postpone=2
+    monkeypatch.setenv("TRAVLAB_CACHE", str(tmp_path))
+    assert auto_flags("llvm")[1] == "default"
+    out = tmp_path / "tune.json"
+    assert main(["tune", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+                 "--rays", "primary", "--json", str(out)]) == 0
+    flags, source = auto_flags("llvm")
+    assert source.startswith("tuned") and tuning_file().exists()
+    assert dk.resolve_config("auto") == dk.TraversalConfig(**flags)
+    assert json.loads(out.read_text())["tuned_flags"] == flags

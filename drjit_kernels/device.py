@@ -1,4 +1,5 @@
-"""The name of the device the active backend runs on (GPU model or CPU model)."""
+"""The name of the device a backend runs on (GPU model or CPU model), for result files
+and for finding tuning results."""
 
 from __future__ import annotations
 

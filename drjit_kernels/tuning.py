@@ -1,0 +1,65 @@
+"""Stored tuning results: the best TraversalConfig measured by ``travlab tune`` per
+backend and device, which the ``auto`` preset uses.
+
+Stored in ``$TRAVLAB_CACHE/tuning.json`` (default ``~/.cache/travlab/tuning.json``), one
+entry per "backend | device name". Without an entry, ``auto`` is the documented default
+for the backend (DEFAULT_AUTO).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from .backend import backend
+from .device import device_name
+
+#: ``auto`` without a tuning result: the best presets measured in this repository's
+#: committed results (results/), per backend.
+DEFAULT_AUTO = {
+    "llvm": {"loop": "while_while", "postpone": 2, "int_minmax": True},
+    "cuda": {"loop": "while_while", "postpone": 0, "int_minmax": True},
+}
+
+
+def tuning_file() -> Path:
+    root = os.environ.get("TRAVLAB_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "travlab") / "tuning.json"
+
+
+def device_key(backend_name: str | None = None) -> str:
+    name = backend_name or backend().name
+    return f"{name} | {device_name(name)}"
+
+
+def load_all() -> dict:
+    path = tuning_file()
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def auto_flags(backend_name: str | None = None) -> tuple[dict, str]:
+    """(flags, source) of the ``auto`` preset on this backend and device."""
+    name = backend_name or backend().name
+    entry = load_all().get(device_key(name))
+    if isinstance(entry, dict) and isinstance(entry.get("flags"), dict):
+        return dict(entry["flags"]), f"tuned ({tuning_file()})"
+    return dict(DEFAULT_AUTO[name]), "default"
+
+
+def store(flags: dict, result: dict, backend_name: str | None = None) -> Path:
+    """Record ``flags`` as the tuned configuration of this backend and device (atomic write)."""
+    path = tuning_file()
+    data = load_all()
+    data[device_key(backend_name)] = {"flags": flags, **result}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tuning.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,74 @@
+"""``travlab tune``: search the flag space on the current backend and device and store the
+best configuration for the ``auto`` preset.
+
+Coordinate descent from ``baseline``: for each flag in turn, every value it can take with
+the others fixed is timed on the given scenes and ray types, and the fastest is kept;
+passes repeat until nothing changes. The score is the geometric mean of MRays/s over all
+(scene, ray type) pairs, so no single ray type dominates.
+"""
+
+from __future__ import annotations
+
+import math
+
+from drjit_kernels.config import CHOICES, TraversalConfig
+from drjit_kernels.tuning import store
+
+from .bench import bench_scene
+
+#: flags the tuner varies (stack_size and layout change memory, not the kernel's logic).
+TUNED = ("loop", "postpone", "persistent", "int_minmax", "node_fetch", "triangle_fetch",
+         "triangle_test")
+
+
+def _spec(flags: dict) -> str:
+    return "baseline" + "".join(f":{k}={str(v).lower()}" for k, v in sorted(flags.items())
+                                if v != getattr(TraversalConfig(), k))
+
+
+def score(rows, spec) -> float:
+    rates = [r["mrays_per_s"] for r in rows if r["config"] == spec and r["mrays_per_s"]]
+    return math.exp(sum(math.log(x) for x in rates) / len(rates)) if rates else 0.0
+
+
+def tune(refs, opts, progress=None, passes: int = 2, log=print):
+    """(best flags, best score, every measured row)."""
+    best = {}
+    all_rows = []
+    best_score = None
+    for _ in range(passes):
+        changed = False
+        for flag in TUNED:
+            candidates = []
+            for value in CHOICES[flag]:
+                trial = {**best, flag: value}
+                try:
+                    TraversalConfig(**trial)
+                except ValueError:
+                    continue
+                candidates.append((_spec(trial), trial))
+            specs = list(dict.fromkeys(spec for spec, _ in candidates))
+            opts.configs = tuple(specs)
+            rows = [r for ref in refs for r in bench_scene(ref, opts, progress)]
+            all_rows.extend(rows)
+            scored = sorted(((score(rows, spec), spec, trial) for spec, trial in candidates),
+                            key=lambda x: -x[0])
+            log(f"{flag}: " + ", ".join(f"{spec.split(':')[-1] if ':' in spec else spec} "
+                                        f"{s:.2f}" for s, spec, _ in scored))
+            top_score, _, top = scored[0]
+            if top != best and (best_score is None or top_score > best_score * 1.01):
+                best, changed = {k: v for k, v in top.items() if v != getattr(TraversalConfig(), k)}, True
+            best_score = max(top_score, best_score or 0.0)
+        if not changed:
+            break
+    return best, best_score, all_rows
+
+
+def run_tune(refs, opts, variant, progress=None, log=print):
+    best, best_score, rows = tune(refs, opts, progress, log=log)
+    flags = TraversalConfig(**best).flags()
+    path = store(flags, {"score_mrays_per_s_geomean": best_score, "variant": variant,
+                         "scenes": [r.name for r in refs], "ray_types": list(opts.ray_types),
+                         "resolution": list(opts.resolution) if opts.resolution else None,
+                         "spp2": opts.spp2})
+    return flags, best_score, rows, path
