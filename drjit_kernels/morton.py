@@ -5,13 +5,19 @@ from __future__ import annotations
 import numpy as np
 
 
+_TABLES = {}
+
+
 def _spread(x: np.ndarray, bits: int, stride: int) -> np.ndarray:
-    """Place bit i of x at bit i * stride (x has ``bits`` bits)."""
-    x = x.astype(np.uint64)
-    out = np.zeros_like(x)
-    for i in range(bits):
-        out |= ((x >> np.uint64(i)) & np.uint64(1)) << np.uint64(i * stride)
-    return out
+    """Place bit i of x at bit i * stride (x has ``bits`` bits), by table lookup."""
+    table = _TABLES.get((bits, stride))
+    if table is None:
+        v = np.arange(1 << bits, dtype=np.uint64)
+        table = np.zeros_like(v)
+        for i in range(bits):
+            table |= ((v >> np.uint64(i)) & np.uint64(1)) << np.uint64(i * stride)
+        _TABLES[(bits, stride)] = table
+    return table[np.asarray(x, np.int64)]
 
 
 def morton2d(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -27,10 +33,12 @@ def morton_pixel_order(width: int, height: int) -> np.ndarray:
 def morton6d_keys(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """60-bit keys interleaving 10 bits of each origin coordinate (normalised to the box
     lo..hi) and each direction component (normalised from [-1, 1])."""
-    span = np.where(hi > lo, hi - lo, 1.0)
-    q = np.concatenate([(o - lo) / span, (d + 1.0) * 0.5], axis=1)
-    q = np.clip(np.nan_to_num(q), 0.0, 1.0)
-    c = np.minimum((q * 1024.0).astype(np.uint64), np.uint64(1023))
+    lo = np.asarray(lo, np.float32)
+    span = np.where(hi > lo, np.asarray(hi, np.float32) - lo, 1.0).astype(np.float32)
+    q = np.concatenate([(np.asarray(o, np.float32) - lo) / span,
+                        (np.asarray(d, np.float32) + 1.0) * 0.5], axis=1)
+    q = np.clip(np.nan_to_num(q, copy=False), 0.0, 1.0)
+    c = np.minimum((q * 1024.0).astype(np.int64), 1023)
     key = np.zeros(len(o), np.uint64)
     for k in range(6):
         key |= _spread(c[:, k], 10, 6) << np.uint64(k)

@@ -114,12 +114,38 @@ def _time_mitsuba(scene, batches, any_hit, coherent, opts):
     return median_ms(samples), results
 
 
-def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
-    """Benchmark rows (DESIGN.md's JSON schema) of one resolved scene for every ray type
-    and configuration of ``opts``."""
-    progress = progress or _NullProgress()
-    configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
+@dataclass
+class SceneSetup:
+    """What every configuration of a scene shares: triangles, tree, packed buffers and the
+    ray batches (made once per scene and options; secondary rays from the baseline
+    kernel's primary hits)."""
+    scene: object
+    soup: object
+    bvh: object
+    build_seconds: float
+    scene_box: tuple
+    ao_radius: float
+    sets: dict
+    accels: dict = field(default_factory=dict)
 
+    def accel_for(self, cfg):
+        key = (cfg.layout, cfg.stack_size)
+        if key not in self.accels:
+            self.accels[key] = dk.pack(self.bvh, layout=cfg.layout, stack_size=cfg.stack_size)
+        check_accel(self.accels[key], cfg)
+        return self.accels[key]
+
+
+_last_setup = {}
+
+
+def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
+    key = (str(ref.xml_path), dk.backend().name, opts.resolution, opts.spp2, opts.sort,
+           opts.batch_size, opts.ao_radius, opts.builder, opts.skip_unsupported,
+           tuple(opts.ray_types))
+    if key in _last_setup:
+        return _last_setup[key]
+    _last_setup.clear()
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)
     soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported)
@@ -127,29 +153,33 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
     t0 = time.perf_counter()
     bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build)
     build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0
-    accels = {}
-
-    def accel_for(cfg):
-        key = (cfg.layout, cfg.stack_size)
-        if key not in accels:
-            accels[key] = dk.pack(bvh, layout=cfg.layout, stack_size=cfg.stack_size)
-        check_accel(accels[key], cfg)
-        return accels[key]
-
     if soup.n_triangles:
         scene_box = (soup.vertices.min(0).astype(np.float64), soup.vertices.max(0).astype(np.float64))
     else:
         scene_box = (np.zeros(3), np.ones(3))
     diag = float(np.linalg.norm(scene_box[1] - scene_box[0]))
     ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * diag
+    setup = SceneSetup(scene, soup, bvh, build_seconds, scene_box, ao_radius, {})
 
     prim, pixels = primary_rays(scene, opts.resolution)
-    base_accel = accel_for(configs[0][1])
-    prim_hits = dk.trace(base_accel, prim, configs[0][1]).numpy()
-    sets = {"primary": [prim]}
+    base = dk.TraversalConfig()
+    prim_hits = dk.trace(setup.accel_for(base), prim, base).numpy()
+    setup.sets["primary"] = [prim]
     if {"ao", "diffuse"} & set(opts.ray_types):
         progress.stage(f"{ref.name}: generating secondary rays")
-        sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
+        setup.sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
+    _last_setup[key] = setup
+    return setup
+
+
+def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
+    """Benchmark rows (DESIGN.md's JSON schema) of one resolved scene for every ray type
+    and configuration of ``opts``."""
+    progress = progress or _NullProgress()
+    configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
+    setup = prepare_scene(ref, opts, progress)
+    scene, soup, bvh, sets = setup.scene, setup.soup, setup.bvh, setup.sets
+    accel_for, ao_radius, build_seconds = setup.accel_for, setup.ao_radius, setup.build_seconds
 
     rows = []
     common = {"scene": ref.name, "triangles": soup.n_triangles, "build_seconds": build_seconds,

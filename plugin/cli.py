@@ -63,7 +63,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
     b.add_argument("--ablate", metavar="BASE", default=None,
-                   help="ablation: BASE and every single-flag change of it (Table 2 today)")
+                   help="ablation: add BASE and every single-flag change of it to --configs "
+                        "(Table 2 for today's hardware)")
     b.add_argument("--json", metavar="PATH", help="write the results as JSON")
     from drjit_kernels.config import FIELDS
     for name in FIELDS:
@@ -115,7 +116,7 @@ def cmd_bench(args, console):
     configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
     if args.ablate:
         from drjit_kernels.config import ablation_specs
-        configs = tuple(ablation_specs(args.ablate))
+        configs = tuple(dict.fromkeys(configs + tuple(ablation_specs(args.ablate))))
     for spec in configs:
         parse_config_spec(spec, **overrides)          # fail early on bad presets or flags
     opts = BenchOptions(ray_types=args.rays, configs=configs, resolution=args.res, spp2=args.spp2,
