@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import drjit as dr
 import numpy as np
 
 from .backend import backend, upload

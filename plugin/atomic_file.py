@@ -19,6 +19,9 @@ def atomic_path(path):
     os.close(fd)
     try:
         yield tmp
+        mask = os.umask(0)                  # mkstemp makes 0600: give it a new file's mode
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -12,7 +12,6 @@ import time
 from dataclasses import dataclass, field
 
 import drjit as dr
-import mitsuba as mi
 import numpy as np
 
 import drjit_kernels as dk
@@ -203,7 +202,17 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
                 mi_np.append({"hit": np.array(valid), "tri": np.array(gid), "t": np.array(t)})
         for name, cfg in configs:
             progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
-            ms, hits, counters = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
+            try:
+                ms, hits, counters = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
+            except Exception as e:        # a failing config is reported; the others go on
+                progress.stage(f"{ref.name} {ray_type}: travlab {name} FAILED: {e}")
+                rows.append({**common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
+                             "rays": n_rays, "error": f"{type(e).__name__}: {e}",
+                             "mrays_per_s": None,
+                             "mitsuba_mrays_per_s": n_rays / (mi_ms * 1e3) if mi_ms > 0 else None,
+                             "hit_agreement": None, "triangle_agreement": None,
+                             "max_rel_t_error": None})
+                continue
             agree = Agreement()
             for h, m in zip(hits, mi_np):
                 if any_hit:

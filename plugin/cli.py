@@ -125,12 +125,22 @@ def cmd_bench(args, console):
                         batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
                         skip_unsupported=args.skip_unsupported, overrides=overrides)
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
-    rows = []
+    rows, failed, interrupted = [], [], False
     started = datetime.datetime.now(datetime.timezone.utc)
     with BenchProgress(console) as progress:
         for ref in refs:
-            rows.extend(bench_scene(ref, opts, progress))
+            try:
+                rows.extend(bench_scene(ref, opts, progress))
+            except KeyboardInterrupt:
+                interrupted = True
+                break
+            except Exception as e:        # report the scene, keep going with the others
+                failed.append({"scene": ref.name, "error": f"{type(e).__name__}: {e}"})
+                console.print(f"[bold red]{ref.name} failed:[/] {e}", highlight=False)
     doc = result_document(rows, variant, opts, started)
+    doc["failed_scenes"] = failed
+    if interrupted:
+        doc["interrupted"] = True
     if args.ablate:
         doc["ablation_base"] = args.ablate
     print_table(console, doc)
@@ -139,8 +149,11 @@ def cmd_bench(args, console):
     if args.json:
         from plugin.atomic_file import write_json
         write_json(args.json, doc)
-        console.print(f"wrote {args.json}")
-    return 0
+        console.print(f"wrote {args.json}" + (" (partial: interrupted)" if interrupted else ""))
+    if interrupted:
+        console.print("[bold red]travlab: interrupted[/]; completed runs are above")
+        return 130
+    return 1 if failed or any("error" in r for r in rows) else 0
 
 
 def cmd_tune(args, console):

@@ -12,6 +12,7 @@ Every file is written through plugin.atomic_file.atomic_path: complete or not at
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,18 @@ from .atomic_file import atomic_path
 
 #: CIEDE2000 difference from which two pixels count as noticeably different.
 NOTICEABLE_DE = 2.0
+#: colour-map entries of a heat map; the rest of its 256-entry PNG palette is greys and MARK_COLOUR.
+COLOURMAP_ENTRIES = 216
+MARK_COLOUR = "#00e5ff"
+
+
+def _colour():
+    """colour-science, imported without its notice that SciPy is missing (travlab needs only
+    the sRGB, Lab and CIEDE2000 functions, which do not use SciPy)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message='.*"SciPy" related API features are not available')
+        import colour
+    return colour
 
 
 def _check_planes(channels: dict) -> tuple:
@@ -62,7 +75,7 @@ def read_exr(path) -> tuple[dict, dict]:
 
 def srgb8(linear: np.ndarray) -> np.ndarray:
     """Linear RGB (or grey) values to 8-bit sRGB (clipped to [0, 1] first)."""
-    import colour
+    colour = _colour()
     encoded = colour.models.eotf_inverse_sRGB(np.clip(np.nan_to_num(linear), 0.0, 1.0))
     return np.round(np.asarray(encoded) * 255.0).astype(np.uint8)
 
@@ -82,16 +95,17 @@ def write_png(path, linear: np.ndarray) -> None:
 
 
 def write_heatmap(path, values: np.ndarray, label: str, title: str | None = None,
-                  cmap: str = "inferno", vmax: float | None = None, percentile: float = 99.5,
-                  background: np.ndarray | None = None) -> float:
-    """A heat map of (H, W) ``values`` with a labelled colour bar, as PNG; returns the vmax used.
+                  cmap: str = "inferno", vmin: float | None = None, vmax: float | None = None,
+                  percentile: float = 99.5, marks: np.ndarray | None = None) -> tuple:
+    """A heat map of (H, W) ``values`` with a labelled colour bar, as PNG; returns (vmin, vmax).
 
-    The scale runs from 0 to ``vmax`` (default: the ``percentile`` of the values, so a few
-    extreme pixels do not wash out the rest; brighter pixels saturate, as the bar's arrow
-    shows). Pixels where ``background`` is True are drawn grey (e.g. camera-ray misses).
+    The scale runs from ``vmin`` to ``vmax``, by default the (100 - ``percentile``)th and
+    ``percentile``th percentiles of the values, so that a few extreme pixels do not wash out
+    the rest; pixels beyond saturate, as the bar's arrows show. Pixels where ``marks`` is
+    True get a ring, so that single pixels stay visible. One image pixel is one PNG pixel.
     """
     import matplotlib
-    matplotlib.use("Agg", force=False)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     v = np.asarray(values, np.float64)
@@ -99,32 +113,56 @@ def write_heatmap(path, values: np.ndarray, label: str, title: str | None = None
         raise ValueError(f"a heat map needs an (H, W) array, got shape {v.shape}")
     h, w = v.shape
     finite = v[np.isfinite(v)]
+    if vmin is None:
+        vmin = float(np.percentile(finite, 100.0 - percentile)) if finite.size else 0.0
     if vmax is None:
         vmax = float(np.percentile(finite, percentile)) if finite.size else 1.0
-    vmax = vmax if vmax > 0 else 1.0
-    shown = np.ma.masked_array(v, mask=background) if background is not None else v
+    vmax = vmax if vmax > vmin else vmin + 1.0
+    below = bool(finite.size and finite.min() < vmin)
+    above = bool(finite.size and finite.max() > vmax)
     dpi = 100
     bar_px, pad_px, top_px = 110, 8, 28 if title else 8
-    fig = Figure(figsize=((w + bar_px + 2 * pad_px) / dpi, (h + top_px + pad_px) / dpi), dpi=dpi)
     W, H = (w + bar_px + 2 * pad_px), (h + top_px + pad_px)
+    fig = Figure(figsize=(W / dpi, H / dpi), dpi=dpi)
     ax = fig.add_axes((pad_px / W, pad_px / H, w / W, h / H))
-    cm = matplotlib.colormaps[cmap].with_extremes(bad="#808080")
-    im = ax.imshow(shown, cmap=cm, vmin=0.0, vmax=vmax, interpolation="nearest")
+    colours = matplotlib.colormaps[cmap].resampled(COLOURMAP_ENTRIES)
+    im = ax.imshow(v, cmap=colours, vmin=vmin, vmax=vmax, interpolation="nearest")
+    if marks is not None and np.any(marks):
+        ys, xs = np.nonzero(marks)
+        ax.scatter(xs, ys, s=70, facecolors="none", edgecolors=MARK_COLOUR, linewidths=0.9)
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
     ax.set_axis_off()
     cax = fig.add_axes(((w + 2 * pad_px) / W, pad_px / H + 0.05 * h / H, 14 / W, 0.9 * h / H))
-    bar = fig.colorbar(im, cax=cax, extend="max" if finite.size and finite.max() > vmax else "neither")
+    extend = {(False, False): "neither", (True, False): "min", (False, True): "max"}.get((below, above), "both")
+    bar = fig.colorbar(im, cax=cax, extend=extend)
     bar.set_label(label, fontsize=8)
     bar.ax.tick_params(labelsize=7)
     if title:
         fig.text(pad_px / W, 1 - 6 / H, title, fontsize=9, va="top")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
-    return vmax
+        _palette_png(rgb, colours, tmp)
+    return vmin, vmax
+
+
+def _palette_png(rgb: np.ndarray, colours, path) -> None:
+    """An 8-bit palette PNG: the colour map's entries plus greys (labels) and the ring colour,
+    mapped without dithering, so the map itself stays exact and the file stays small."""
+    from PIL import Image
+    lut = np.round(colours(np.arange(COLOURMAP_ENTRIES))[:, :3] * 255).astype(np.uint8)
+    greys = np.repeat(np.linspace(0, 255, 256 - COLOURMAP_ENTRIES - 1).round().astype(np.uint8)[:, None], 3, 1)
+    mark = np.array([[int(MARK_COLOUR[k:k + 2], 16) for k in (1, 3, 5)]], np.uint8)
+    pal = Image.new("P", (1, 1))
+    pal.putpalette(np.concatenate([lut, greys, mark]).reshape(-1).tolist())
+    Image.fromarray(rgb).quantize(palette=pal, dither=Image.Dither.NONE).save(path, format="PNG", optimize=True)
 
 
 def lab(linear_rgb: np.ndarray) -> np.ndarray:
     """CIE L*a*b* (D65) of linear sRGB values (H, W, 3) or grey (H, W)."""
-    import colour
+    colour = _colour()
     a = np.asarray(linear_rgb, np.float64)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
@@ -151,7 +189,7 @@ class ImageDifference:
 
 def image_difference(a: np.ndarray, b: np.ndarray, threshold: float = NOTICEABLE_DE) -> ImageDifference:
     """Per-pixel CIEDE2000 of two linear-sRGB images (H, W, 3) or grey (H, W)."""
-    import colour
+    colour = _colour()
     a, b = np.asarray(a), np.asarray(b)
     if a.shape != b.shape:
         raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")

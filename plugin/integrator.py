@@ -9,14 +9,20 @@
 
 The integrator renders whole images in ``render()`` (not per sample), from the same batched
 pieces as the benchmark: camera rays in 2D Morton order, N secondary rays per primary hit
-(drjit_kernels.secondary_rays), sorted batches, one ``dk.trace`` per batch. With
+(drjit_kernels.secondary_rays) in batches of 2^20, one ``dk.trace`` per batch. Batches are
+sorted by their 6D Morton key only with ``sort=true``: the numpy sort costs more on the CPU
+than it saves the LLVM kernel (sibenik AO: 3.1 s sorted, 2.1 s unsorted). With
 ``reference=true`` exactly the same rays go through Mitsuba's own intersector instead, so an
 A/B difference of the two images measures the intersectors and nothing else.
 
 Image: grey RGB, 0 where the camera ray misses.
     primary  |cos| between the camera ray and the geometric normal (an eye light)
     ao       share of the AO rays (length ao_radius, any hit) that hit nothing
-    diffuse  share of the unbounded diffuse rays (closest hit) that escape the scene
+    diffuse  obscurance from the unbounded diffuse rays (closest hit): the mean of
+             1 - exp(-t / ao_radius) over the rays, t the closest hit's distance, 1 for a ray
+             that escapes. Unlike AO it uses every ray's closest-hit distance, so the image
+             shows (and an A/B image checks) the closest hits; the plain share of escaping
+             rays would be black in any closed interior.
 AOVs (channels after R, G, B): ``t`` (camera-ray hit distance, 0 on a miss) and
 ``triangle_id`` (travlab's global triangle id, -1 on a miss), both of each pixel's first
 camera sample, which goes through the pixel centre; with ``stats=true`` also
@@ -40,7 +46,7 @@ import mitsuba as mi
 import numpy as np
 
 import drjit_kernels as dk
-from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig
+from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
 from drjit_kernels.morton import morton_pixel_order
 from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
                                           sorted_batches)
@@ -66,21 +72,22 @@ def channel_names(stats: bool = False) -> tuple:
 # -- properties --------------------------------------------------------------------------
 
 def _flag_kind(name: str) -> str:
-    if name in CHOICES:
-        first = CHOICES[name][0]
-        return "bool" if isinstance(first, bool) else "int" if isinstance(first, int) else "string"
-    return {"fetch_threshold": "float", "stack_size": "int"}[name]
+    """The property type of a TraversalConfig flag, from the type of its default."""
+    default = getattr(TraversalConfig(), name)
+    return {bool: "bool", int: "int", float: "float", str: "string"}[type(default)]
 
 
 #: property -> (kind, default, valid values or a description).
 PROPERTIES = {
     "rays": ("string", "primary", RAY_TYPES),
-    "config": ("string", "baseline", tuple(PRESETS)),
-    "ao_radius": ("float", None, "a number > 0 (default: 5% of the scene's bounding-box diagonal)"),
+    "config": ("string", "baseline", f"a preset ({', '.join(PRESETS)}), optionally followed by "
+               ":flag=value changes, e.g. kepler:postpone=0"),
+    "ao_radius": ("float", None, "a number > 0 (default: 5% of the scene's bounding-box diagonal); "
+                  "the AO ray length, and the distance scale of the diffuse image"),
     "samples": ("int", 32, "an integer >= 1"),
     "reference": ("bool", False, (False, True)),
     "stats": ("bool", False, (False, True)),
-    "sort": ("bool", True, (False, True)),
+    "sort": ("bool", False, (False, True)),
     "skip_unsupported": ("bool", False, (False, True)),
     **{name: (_flag_kind(name), None, CHOICES.get(name, f"see TraversalConfig.{name}"))
        for name in FIELDS},
@@ -142,11 +149,17 @@ def parse_properties(props) -> dict:
                          "valid values: an integer >= 1")
     flags = {k: v for k, v in given.items() if k in FIELDS}
     try:
-        out["config"] = dk.resolve_config(out["config"], **flags)
+        parse_config_spec(out["config"])
     except ValueError as e:
-        raise ValueError(f"{NAME} integrator: {e}") from None
+        raise ValueError(f"{NAME} integrator: property 'config' = {out['config']!r}: {e}") from None
+    try:
+        out["config"] = parse_config_spec(out["config"], **flags)
+    except ValueError as e:
+        raise ValueError(f"{NAME} integrator: traversal flag properties "
+                         f"({', '.join(f'{k}={v!r}' for k, v in flags.items())}): {e}") from None
     out["config_name"] = given.get("config", PROPERTIES["config"][1])
     out["flags"] = flags
+    out["given"] = given
     if out["stats"] and out["reference"]:
         raise ValueError(f"{NAME} integrator: properties 'stats' and 'reference' cannot both be true: "
                          "Mitsuba's intersector reports no traversal statistics")
@@ -243,8 +256,11 @@ class _Kernels:
         h = hits.numpy()
         stats = None
         if self.stats:
-            stats = {k: np.array(hits.stats[k]) if k in hits.stats else np.zeros(n, np.uint32)
-                     for k in STATS_AOVS}
+            missing = [k for k in STATS_AOVS if k not in (hits.stats or {})]
+            if missing:
+                raise RuntimeError(f"{NAME} integrator: drjit_kernels.trace(stats=True) returned no "
+                                   f"counter(s) {', '.join(missing)}")
+            stats = {k: np.array(hits.stats[k]) for k in STATS_AOVS}
         tri = np.where(h["hit"], h["tri"].astype(np.int64), -1)
         return h["hit"], h["t"], tri, stats
 
@@ -259,7 +275,7 @@ class _Kernels:
 class _Mitsuba:
     """Mitsuba's intersector (Embree / OptiX) on the same rays, hits mapped to global ids."""
 
-    def __init__(self, data: SceneData, coherent: bool = False):
+    def __init__(self, data: SceneData):
         self.data = data
 
     def closest(self, rays):
@@ -298,9 +314,10 @@ def camera_rays(sensor, width: int, height: int, order: np.ndarray, offset=(0.5,
     idx = mi.UInt32(order)
     pos = mi.Point2f(mi.Float(idx % width) + offset[0], mi.Float(idx // width) + offset[1])
     ray, _ = sensor.sample_ray(0.0, 0.5, pos / mi.ScalarPoint2f(width, height), mi.Point2f(0.5))
-    o = np.array(ray.o).T.reshape(-1, 3).astype(np.float64)
-    d = np.array(ray.d).T.reshape(-1, 3).astype(np.float64)
-    maxt = np.broadcast_to(np.array(ray.maxt, np.float32), (len(order),))
+    n = len(order)
+    o = np.broadcast_to(np.array(ray.o, np.float64).reshape(3, -1).T, (n, 3)).copy()
+    d = np.broadcast_to(np.array(ray.d, np.float64).reshape(3, -1).T, (n, 3)).copy()
+    maxt = np.broadcast_to(np.array(ray.maxt, np.float32), (n,))
     return dk.Rays.from_numpy(o, d, 0.0, maxt), o, d
 
 
@@ -329,6 +346,8 @@ def _make_class():
             self.stats = opts["stats"]
             self.sort = opts["sort"]
             self.skip_unsupported = opts["skip_unsupported"]
+            #: the properties as given (typed), e.g. to derive a variant of this integrator.
+            self.properties = dict(opts["given"])
             #: callable(stage, done, total) told about long work (the CLI sets one).
             self.progress = None
             #: facts of the last render: ray counts, AO radius used, BVH build time.
@@ -386,8 +405,12 @@ def _make_class():
             progress = self.progress or _NoProgress()
             data = scene_data(scene, self.skip_unsupported, progress)
             inter = _Mitsuba(data) if self.reference else _Kernels(data, self.config, self.stats)
-            w, h = (int(x) for x in sensor.film().crop_size())
+            film = sensor.film()
+            w, h = (int(x) for x in film.crop_size())
             npx = w * h
+            # Per-pixel rotations are seeded by the pixel's id in the whole film, so a crop
+            # window renders the same rays as the full image there.
+            (fw, fh), (ox, oy) = (int(x) for x in film.size()), (int(x) for x in film.crop_offset())
             order = morton_pixel_order(w, h).astype(np.int64)
             ao_radius = self.ao_radius or DEFAULT_AO_FRACTION * max(data.diagonal, 1e-30)
             value = np.zeros(npx)
@@ -415,7 +438,8 @@ def _make_class():
                 if self.rays == "primary":
                     value[order[hi]] += np.abs(np.sum(data.normals[tri[hi]] * d[hi], axis=1))
                     continue
-                keys = (order.astype(np.uint64) + np.uint64(npx) * np.uint64(s + spp * seed)) \
+                film_pixel = (order // w + oy) * fw + order % w + ox
+                keys = (film_pixel.astype(np.uint64) + np.uint64(fw * fh) * np.uint64(s + spp * seed)) \
                     & np.uint64(0xFFFFFFFF)
                 chunk = max(1, BATCH_SIZE // self.samples)
                 for start in range(0, len(hi), chunk):
@@ -429,8 +453,8 @@ def _make_class():
                         blocked, st2 = inter.occluded(dk.Rays.from_numpy(so[idx], sd[idx], 0.0, ao_radius))
                         free = ~blocked
                     else:
-                        hit2, _, _, st2 = inter.closest(dk.Rays.from_numpy(so[idx], sd[idx], 0.0, UNBOUNDED))
-                        free = ~hit2
+                        hit2, t2, _, st2 = inter.closest(dk.Rays.from_numpy(so[idx], sd[idx], 0.0, UNBOUNDED))
+                        free = np.where(hit2, -np.expm1(-np.where(hit2, t2, 0.0) / ao_radius), 1.0)
                     value += np.bincount(owner, weights=free, minlength=npx) / self.samples
                     for k, a in (st2 or {}).items():
                         stats[k] += np.bincount(owner, weights=a, minlength=npx)
@@ -440,7 +464,7 @@ def _make_class():
                 done += (npx - len(hi)) * per_sample
             progress(f"{self.rays} rays", total, total)
             self.last_render = {"primary_rays": n_primary, "secondary_rays": n_secondary,
-                                "ao_radius": ao_radius if self.rays == "ao" else None,
+                                "ao_radius": ao_radius if self.rays != "primary" else None,
                                 "triangles": data.soup.n_triangles, "spp": spp,
                                 "build_seconds": getattr(data.bvh, "build_seconds", 0.0),
                                 "skipped_shapes": list(data.soup.skipped)}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from drjit_kernels import Rays
 from drjit_kernels.morton import morton_pixel_order

@@ -72,3 +72,39 @@ def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
     assert source.startswith("tuned") and tuning_file().exists()
     assert dk.resolve_config("auto") == dk.TraversalConfig(**flags)
     assert json.loads(out.read_text())["tuned_flags"] == flags
+
+
+def test_failing_config_is_reported_and_the_rest_go_on(tmp_path, monkeypatch):
+    import plugin.bench as pb
+    real = pb._time_ours
+
+    def flaky(accel, batches, cfg, any_hit, opts):
+        if cfg.int_minmax is False and cfg.postpone == 2:
+            raise RuntimeError("simulated kernel failure")
+        return real(accel, batches, cfg, any_hit, opts)
+    monkeypatch.setattr(pb, "_time_ours", flaky)
+    out = tmp_path / "r.json"
+    rc = main(["bench", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+               "--rays", "primary", "--configs", "kepler:int_minmax=false,kepler", "--json", str(out)])
+    assert rc == 1
+    runs = json.loads(out.read_text())["runs"]
+    assert "simulated kernel failure" in runs[0]["error"] and runs[0]["mrays_per_s"] is None
+    assert runs[1]["mrays_per_s"] > 0
+
+
+def test_interrupted_benchmark_keeps_completed_results(tmp_path, monkeypatch):
+    import plugin.bench as pb
+    real, calls = pb.bench_scene, []
+
+    def interrupt_second(ref, opts, progress=None):
+        calls.append(ref.name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(ref, opts, progress)
+    monkeypatch.setattr(pb, "bench_scene", interrupt_second)
+    out = tmp_path / "r.json"
+    rc = main(["bench", "hall:30k", "hall:40k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+               "--rays", "primary", "--json", str(out)])
+    assert rc == 130
+    doc = json.loads(out.read_text())
+    assert doc["interrupted"] is True and [r["scene"] for r in doc["runs"]] == ["hall:30000"]

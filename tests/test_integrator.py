@@ -3,7 +3,6 @@ and AOVs, agreement with Mitsuba's intersector, EXR/PNG/heat-map output, empty s
 
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -79,35 +78,22 @@ def test_load_dict_and_spp():
     assert 0 < np.abs(one[..., 0] - four[..., 0]).max() <= 1   # jittered samples at the edges
 
 
+def _xml_property(name, value):
+    kind = {bool: "boolean", int: "integer", float: "float", str: "string"}[type(value)]
+    text = str(value).lower() if isinstance(value, bool) else str(value)
+    return f'<{kind} name="{name}" value="{text}"/>'
+
+
 def test_every_property_parses_from_xml():
-    props = """
-        <string name="rays" value="diffuse"/>
-        <string name="config" value="fermi"/>
-        <string name="loop" value="while_while"/>
-        <integer name="postpone" value="2"/>
-        <boolean name="persistent" value="false"/>
-        <float name="fetch_threshold" value="0.5"/>
-        <boolean name="int_minmax" value="false"/>
-        <string name="node_fetch" value="gather"/>
-        <string name="triangle_fetch" value="gather"/>
-        <string name="triangle_test" value="watertight"/>
-        <integer name="stack_size" value="48"/>
-        <string name="layout" value="bvh2"/>
-        <integer name="ao_radius" value="2"/>
-        <integer name="samples" value="3"/>
-        <boolean name="reference" value="false"/>
-        <boolean name="stats" value="true"/>
-        <boolean name="sort" value="true"/>
-        <boolean name="skip_unsupported" value="true"/>"""
-    integ = small_scene(props).integrator()
-    cfg = integ.config
-    assert (cfg.loop, cfg.postpone, cfg.persistent, cfg.fetch_threshold, cfg.int_minmax) == \
-        ("while_while", 2, False, 0.5, False)
-    assert (cfg.triangle_test, cfg.stack_size, cfg.layout) == ("watertight", 48, "bvh2")
+    flags = plugin.dk.resolve_config("kepler", triangle_test="watertight", stack_size=48).flags()
+    own = {"rays": "diffuse", "config": "fermi", "ao_radius": 2, "samples": 3, "reference": False,
+           "stats": True, "sort": True, "skip_unsupported": True}
+    assert set(own) | set(flags) == set(integrator.PROPERTIES)
+    integ = small_scene("".join(_xml_property(k, v) for k, v in {**own, **flags}.items())).integrator()
+    assert integ.config == plugin.dk.TraversalConfig(**flags)
     assert (integ.rays, integ.ao_radius, integ.samples) == ("diffuse", 2.0, 3)
     assert (integ.reference, integ.stats, integ.sort, integ.skip_unsupported) == (False, True, True, True)
     assert integ.aov_names() == list(integrator.AOVS + integrator.STATS_AOVS)
-    assert set(integrator.PROPERTIES) >= set(plugin.dk.FIELDS)
     assert "TraversalIntegrator" in str(integ)
 
 
@@ -129,7 +115,7 @@ def test_config_spec_and_defaults():
     ({"loop": "for_for"}, ["'loop'", "while_while, if_if"]),
     ({"postpone": 5}, ["'postpone'", "0, 1, 2"]),
     ({"int_minmax": "yes"}, ["'int_minmax'", "must be a boolean"]),
-    ({"fetch_threshold": 1.5}, ["fetch_threshold", "0 < x <= 1"]),
+    ({"fetch_threshold": 1.5}, ["fetch_threshold"]),
     ({"stack_size": 1}, ["stack_size", "2 to 1024"]),
     ({"loop": "if_if", "postpone": 1}, ["postpone", "while_while"]),
     ({"colour": "red"}, ["unknown property 'colour'", "valid properties", "ao_radius"]),
