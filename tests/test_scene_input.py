@@ -80,3 +80,15 @@ def test_scene_without_triangles_benchmarks_as_all_misses(tmp_path):
     assert prim["hit_agreement"] == 1.0
     assert {r["ray_type"] for r in rows} == {"primary", "ao", "diffuse"}
     assert all(r["rays"] == 0 for r in rows if r["ray_type"] != "primary")
+
+
+def test_obj_and_ply_files(tmp_path):
+    (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
+    m = mi.load_dict({"type": "obj", "filename": str(tmp_path / "quad.obj")})
+    m.write_ply(str(tmp_path / "quad.ply"))
+    path = write(tmp_path, '<shape type="obj"><string name="filename" value="quad.obj"/></shape>'
+                           '<shape type="ply"><string name="filename" value="quad.ply"/>'
+                           '<transform name="to_world"><translate z="1"/></transform></shape>')
+    soup = scene_triangles(str(path))
+    assert soup.n_triangles == 4
+    assert sorted(set(np.round(soup.vertices[:, 2], 6))) == [0.0, 1.0]
