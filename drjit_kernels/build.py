@@ -11,9 +11,11 @@ import numpy as np
 
 from . import build_cache
 from .build_sah import build_sah
+from .build_sbvh import build_sbvh
+from .build_sweep import build_sweep
 from .bvh import BVH
 
-BUILDERS = {"sah": build_sah}
+BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
 
 

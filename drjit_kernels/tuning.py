@@ -16,11 +16,13 @@ from pathlib import Path
 from .backend import backend
 from .device import device_name
 
-#: ``auto`` without a tuning result: the best presets measured in this repository's
-#: committed results (results/), per backend.
+#: ``auto`` without a tuning result, per backend. LLVM: the baseline, the fastest preset in
+#: results/llvm/bench_presets.json (speculation only adds node visits where each lane
+#: decides alone). CUDA: the baseline with integer min/max, as the 2012 kernels' analogue
+#: measured equal or faster on an H100 (reference/ANCHORS.md); see results/cuda/.
 DEFAULT_AUTO = {
-    "llvm": {"loop": "while_while", "postpone": 2, "int_minmax": True},
-    "cuda": {"loop": "while_while", "postpone": 0, "int_minmax": True},
+    "llvm": {},
+    "cuda": {"int_minmax": True},
 }
 
 

@@ -88,13 +88,21 @@ def _time_ours(accel, batches, cfg, any_hit, opts):
     hits = [finish_hits(accel, p[0], p[1], r[0], r[1]).numpy() for p, r in zip(prepared, results)]
     counters = None
     if opts.stats:     # one more, untimed launch with the counters compiled in
-        sums = {}
+        sums, busy, slots = {}, 0.0, 0.0
+        width = 32 if dk.backend().name == "cuda" else 16
         for p in prepared:
             _, _, c = launch(accel, p, cfg, any_hit, stats=True)
             for k, v in c.items():
                 sums[k] = sums.get(k, 0) + int(dr.sum(dr.uint64_array_t(type(v))(v))[0])
+            it = np.array(c["iterations"], np.float64)
+            groups = it[:len(it) // width * width].reshape(-1, width)
+            busy, slots = busy + groups.sum(), slots + groups.max(axis=1).sum() * width
         n = sum(len(p[4]) for p in prepared)
         counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
+        if not cfg.persistent and slots:
+            # Loop iterations of each ray over those of the slowest ray of its SIMD packet
+            # (LLVM: 16 lanes) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
+            counters["simd_efficiency_estimate"] = busy / slots
     return median_ms(samples), hits, counters
 
 

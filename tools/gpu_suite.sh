@@ -13,7 +13,7 @@ cat "$out/gpu.txt"
 run() { python3 -m plugin.cli "$@" 2>&1 | grep -E '│|┃|wrote|best|error|Error|FAILED|failed|^[a-z_]+: ' || true; }
 if [ "$phase" = 1 ]; then
     run bench sibenik crytek_sponza --variant cuda_ad_rgb --json "$out/bench_presets.json" \
-        --configs baseline,tesla,fermi,kepler,baseline:int_minmax=true,baseline:persistent=true,baseline:node_fetch=texture,baseline:loop=if_if,baseline:triangle_test=watertight
+        --configs baseline,tesla,fermi,kepler,baseline:int_minmax=true,baseline:persistent=true,baseline:node_fetch=texture
 else
     run bench sibenik crytek_sponza --variant cuda_ad_rgb --json "$out/ablation_baseline.json" \
         --configs baseline --ablate baseline

@@ -1,0 +1,378 @@
+"""Top-down full-sweep SAH BVH builder, vectorised level by level.
+
+Every node of a level is split at once with numpy. Per node and axis the
+references are kept sorted by box centroid, so the SAH of every split
+position follows from a prefix and a suffix sweep of their boxes (the full
+sweep of MacDonald & Booth 1990, as in Wald 2007 and the object splits of
+Stich et al. 2009):
+
+    C_split = C_node * A + C_tri * (A_L * N_L + A_R * N_R)
+
+compared with the leaf cost C_tri * N * A (costs of the paper's GPU
+platform: node 1, triangle 1).
+
+The three sorted orders are made once, at the root. A split keeps them: the
+references of each child stay in the order they had in the parent, so the
+only Python loops run over levels and axes, never over nodes or triangles.
+The segmented prefix min/max runs as one ``ufunc.accumulate`` over the whole
+level: box coordinates become order-preserving integers, offset by the node
+number times 2^32 so that no running extreme crosses into the next node.
+
+``build_levels`` is the level loop; ``build_sbvh`` plugs its spatial splits
+into it, which may duplicate references and re-sort the children it makes.
+"""
+
+from __future__ import annotations
+
+from time import perf_counter
+
+import numpy as np
+
+from .build_sah import _area_dtype, _empty_bvh, _segment_bounds, half_area, triangle_bounds
+from .bvh import BVH, sah_cost
+
+_SHIFT = 32
+_FALLBACK_COST = 1e300
+
+
+def sortable(x: np.ndarray) -> np.ndarray:
+    """float32 -> int32 with the same order (for non-NaN values)."""
+    b = np.ascontiguousarray(x, np.float32).view(np.int32)
+    return b ^ ((b >> 31) & np.int32(0x7FFFFFFF))
+
+
+def unsortable(s: np.ndarray) -> np.ndarray:
+    """The inverse of ``sortable``."""
+    s = np.ascontiguousarray(s, np.int32)
+    return (s ^ ((s >> 31) & np.int32(0x7FFFFFFF))).view(np.float32)
+
+
+def centroid_keys(box: np.ndarray, axis: int) -> np.ndarray:
+    """Order-preserving int64 keys of the box centroids on ``axis`` (no overflow for huge boxes)."""
+    c = box[axis] * np.float32(0.5) + box[3 + axis] * np.float32(0.5)
+    return sortable(c).astype(np.int64) + (1 << 31)
+
+
+def size_classes(cnt: np.ndarray) -> np.ndarray:
+    """Padded length per node: the smallest 2^k or 3 * 2^(k-1) not below its count."""
+    p = np.left_shift(1, np.ceil(np.log2(np.maximum(cnt, 1))).astype(np.int64))
+    three = 3 * (p // 4)
+    return np.where((three >= cnt) & (p >= 4), three, p)
+
+
+_ROW_LOOP_MIN_NODES = 32
+
+
+def _neg_areas(b: np.ndarray, dtype) -> np.ndarray:
+    """Half surface areas of boxes stored as ``sortable`` rows (6, ...): lo xyz, -hi xyz."""
+    b = unsortable(b)
+    if b.dtype != dtype:
+        b = b.astype(dtype)
+    ex = b[0] + b[3]
+    ey = b[1] + b[4]
+    ez = b[2] + b[5]
+    area = ex * ey
+    ex += ey
+    ex *= ez
+    area += ex
+    return area
+
+
+def _running_min(g: np.ndarray, rows: bool):
+    """Prefix and suffix running minimum of ``g`` (6, L, m) along its L references.
+
+    ``rows``: step over the L rows with one vector minimum each (fast for
+    many short nodes); else run ``ufunc.accumulate`` along each long node.
+    """
+    if rows:
+        prefix = np.empty_like(g)
+        suffix = np.empty_like(g)
+        prefix[:, 0], suffix[:, -1] = g[:, 0], g[:, -1]
+        for i in range(1, g.shape[1]):
+            np.minimum(prefix[:, i - 1], g[:, i], out=prefix[:, i])
+            np.minimum(suffix[:, -i], g[:, -i - 1], out=suffix[:, -i - 1])
+        return prefix, suffix
+    prefix = np.minimum.accumulate(g, axis=1)
+    suffix = np.minimum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
+    return prefix, suffix
+
+
+def object_splits(box, order, off, cnt, limit: int, dtype):
+    """Best full-sweep object split of every node of a level.
+
+    ``box`` (6, R) are the reference boxes grouped by node (``off``, ``cnt``),
+    ``order`` (3, R) the positions sorted by centroid within each node on
+    each axis. A split puts the first N_L references of one order on the
+    left; it is allowed when both sides are non-empty and neither holds more
+    than ``limit``. Returns per node the cost A_L N_L + A_R N_R (areas in
+    ``dtype``), the axis, N_L, and the boxes of both sides (6, n) each; where
+    no position is allowed the cost is a huge finite number and the split
+    the median one.
+
+    Nodes of similar size are swept together as one padded block (6, L, m).
+    Boxes are kept as ``sortable`` integers of (lo, -hi), so that one running
+    integer minimum does all six bounds (twice as fast as a float one).
+    """
+    r, n = box.shape[1], cnt.shape[0]
+    comp = np.empty((6, r + 1), np.int32)
+    comp[:3, :r] = sortable(box[:3])
+    comp[3:, :r] = sortable(-box[3:])
+    comp[:, r] = sortable(np.array([np.inf], np.float32))[0]
+    orders = np.concatenate([order, np.full((3, 1), r, order.dtype)], axis=1)
+    cost = np.full((3, n), np.inf)
+    pos = np.zeros((3, n), np.int64)
+    left_box = np.zeros((3, 6, n), np.int32)
+    right_box = np.zeros((3, 6, n), np.int32)
+    size = size_classes(cnt)
+    for length in np.unique(size[cnt > 1]):
+        nodes = np.flatnonzero((size == length) & (cnt > 1))
+        m = nodes.shape[0]
+        i = np.arange(length)[:, None]
+        c_nodes = cnt[nodes]
+        slots = np.where(i < c_nodes, off[nodes] + i, r)
+        n_left = (i + 1).astype(dtype)
+        n_right = np.maximum(c_nodes - i - 1, 0).astype(dtype)
+        invalid = (i + 1 < np.maximum(c_nodes - limit, 1)) | (i + 1 > np.minimum(c_nodes - 1, limit))
+        cols = np.arange(m)
+        for a in range(3):
+            prefix, suffix = _running_min(np.take(comp, orders[a][slots], axis=1), m >= _ROW_LOOP_MIN_NODES)
+            with np.errstate(invalid="ignore", over="ignore"):
+                c = _neg_areas(prefix, dtype)
+                c *= n_left
+                c[:-1] += _neg_areas(suffix[:, 1:], dtype) * n_right[:-1]
+            c[invalid] = np.inf
+            best = np.argmin(c, axis=0)
+            cost[a, nodes] = c[best, cols]
+            pos[a, nodes] = best + 1
+            left_box[a][:, nodes] = prefix[:, best, cols]
+            right_box[a][:, nodes] = suffix[:, np.minimum(best + 1, length - 1), cols]
+    fallback = ~np.isfinite(cost.min(axis=0))
+    if fallback.any():
+        cost[0, fallback] = _FALLBACK_COST
+        pos[0, fallback] = np.clip(cnt // 2, np.maximum(cnt - limit, 1), np.minimum(cnt - 1, limit))[fallback]
+    axis = np.argmin(cost, axis=0)
+    nodes = np.arange(n)
+    lb, rb = unsortable(left_box[axis, :, nodes].T), unsortable(right_box[axis, :, nodes].T)
+    lb[3:] *= -1
+    rb[3:] *= -1
+    return cost[axis, nodes], axis, pos[axis, nodes], lb, rb
+
+
+def _side_ranks(side: np.ndarray, group_start: np.ndarray) -> np.ndarray:
+    """Rank of each element among the earlier ones of its group with the same side (0/1).
+
+    Groups are contiguous runs; ``group_start`` gives each element's run start.
+    """
+    s = side.astype(np.int64)
+    before = np.cumsum(s) - s
+    right = before - before[group_start]
+    return np.where(side == 1, right, np.arange(side.shape[0]) - group_start - right)
+
+
+def _run_starts(sizes: np.ndarray) -> np.ndarray:
+    """Per element of consecutive runs of ``sizes``, the index where its run starts."""
+    return np.repeat(np.cumsum(sizes) - sizes, sizes)
+
+
+def _object_sides(order, seg, off, split, axis, n_left, r: int) -> np.ndarray:
+    """0 (left) / 1 (right) per reference of the object-split nodes ``split``; 2 elsewhere."""
+    side = np.full(r, 2, np.int8)
+    rank = np.arange(r) - off[seg]
+    for a in range(3):
+        mine = (split & (axis == a))[seg]
+        q = order[a][mine]
+        side[q] = rank[mine] >= n_left[seg[mine]]
+    return side
+
+
+def build_levels(ids, box, n_triangles: int, options: dict, progress=None, spatial=None):
+    """Level-synchronous top-down build over references ``ids`` with boxes ``box`` (6, R).
+
+    ``spatial``, when given, offers spatial splits (see build_sbvh): its
+    ``find`` returns a cost per node comparable with the object splits', its
+    ``perform`` the sides of the references of the nodes that take one (3:
+    both, with a clipped box for each side). Nodes are numbered level by
+    level; inner node boxes are refitted to their children at the end, which
+    only matters when spatial splits clipped references. Returns the BVH and
+    its depth.
+    """
+    leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
+    c_node, c_tri = options["node_cost"], options["triangle_cost"]
+    area_dtype = _area_dtype(box[:3].min(axis=1), box[3:].max(axis=1), ids.shape[0])
+    order = np.stack([np.argsort(centroid_keys(box, a), kind="stable") for a in range(3)])
+    cnt = np.array([ids.shape[0]], np.int64)
+    levels, prims = [], []
+    n_nodes, n_prims, placed, depth = 1, 0, 0, 0
+    for level in range(max_depth + 1):
+        depth = level
+        r, n = ids.shape[0], cnt.shape[0]
+        off = np.cumsum(cnt) - cnt
+        seg = np.repeat(np.arange(n), cnt)
+        lo, hi = _segment_bounds(box[:3], seg, off)[0], _segment_bounds(box[3:], seg, off)[1]
+        node_box = np.concatenate([lo, hi])
+        remaining = max_depth - level
+        use_spatial = np.zeros(n, bool)
+        if remaining > 0:
+            limit = min(leaf_max * 2 ** min(remaining - 1, 62), 2 ** 62)
+            best, axis, n_left, lbox, rbox = object_splits(box, order, off, cnt, limit, area_dtype)
+            if spatial is not None:
+                s_cost, plan = spatial.find(level, ids, box, seg, off, cnt, node_box, lbox, rbox, limit,
+                                            active=cnt > 1)
+                use_spatial = s_cost < best
+                best = np.minimum(best, s_cost)
+            area = half_area(node_box)
+            leaf = (cnt <= 1) | ((cnt <= leaf_max) & (c_tri * cnt * area <= c_node * area + c_tri * best))
+        else:
+            leaf = np.ones(n, bool)
+        use_spatial &= ~leaf
+
+        first = np.zeros(n, np.int64)
+        leaf_cnt = cnt[leaf]
+        first[leaf] = n_prims + np.cumsum(leaf_cnt) - leaf_cnt
+        leaf_refs = np.repeat(leaf, cnt)
+        prims.append(ids[leaf_refs])
+        n_prims += prims[-1].shape[0]
+        placed += prims[-1].shape[0]
+
+        inner = ~leaf
+        k = int(np.count_nonzero(inner))
+        kid = np.full(n, -1, np.int64)
+        kid[inner] = 2 * np.arange(k)
+        levels.append(dict(lo=lo.T, hi=hi.T, kid=kid, first=first, count=np.where(leaf, cnt, 0)))
+        n_nodes += n
+        if progress is not None:
+            progress(placed, placed + r - int(leaf_refs.sum()))
+        if k == 0:
+            break
+
+        pieces = None
+        if use_spatial.any():
+            s_side, pieces, failed = spatial.perform(plan, use_spatial, ids, box, seg, off, cnt)
+            use_spatial &= ~failed
+        side = _object_sides(order, seg, off, inner & ~use_spatial, axis, n_left, r)
+        if use_spatial.any():
+            spatial_refs = use_spatial[seg]
+            side[spatial_refs] = s_side[spatial_refs]
+        ids, box, order, cnt = _next_level(ids, box, order, seg, side, pieces, inner, use_spatial, k)
+
+    return _assemble(levels, prims, n_triangles, refit=spatial is not None), depth
+
+
+def _next_level(ids, box, order, seg, side, pieces, inner, use_spatial, k):
+    """The references of the children, grouped by child, and their sorted orders.
+
+    Children of object splits keep the parent's orders (a stable partition);
+    those of spatial splits, whose boxes changed, are sorted anew.
+    """
+    r = ids.shape[0]
+    mult = np.where(side == 2, 0, np.where(side == 3, 2, 1))
+    src = np.repeat(np.arange(r), mult)
+    first_entry = np.cumsum(mult) - mult
+    e_side = side[src].astype(np.int8)
+    e_box = box[:, src]
+    straddle = np.flatnonzero(side == 3)
+    if straddle.shape[0]:
+        e_side[first_entry[straddle]] = 0
+        e_side[first_entry[straddle] + 1] = 1
+        e_box[:, first_entry[straddle]] = pieces[0]
+        e_box[:, first_entry[straddle] + 1] = pieces[1]
+    rank = np.cumsum(inner) - inner
+    e_parent = seg[src]
+    e_child = 2 * rank[e_parent] + e_side
+    new_cnt = np.bincount(e_child, minlength=2 * k).astype(np.int64)
+    new_off = np.cumsum(new_cnt) - new_cnt
+    parent_entries = np.bincount(e_parent, minlength=inner.shape[0])
+    pos = new_off[e_child] + _side_ranks(e_side, _run_starts(parent_entries[inner]))
+
+    e = src.shape[0]
+    new_ids = np.empty(e, ids.dtype)
+    new_ids[pos] = ids[src]
+    new_box = np.empty((6, e), np.float32)
+    new_box[:, pos] = e_box
+    new_order = np.empty((3, e), np.int64)
+
+    kept = inner & ~use_spatial
+    kept_refs = kept[seg]
+    kept_cnt = np.bincount(seg[kept_refs], minlength=inner.shape[0])[kept]
+    group_start = _run_starts(kept_cnt)
+    spatial_child = np.repeat(use_spatial[inner], 2)
+    new_seg = np.repeat(np.arange(2 * k), new_cnt)
+    spatial_slots = np.flatnonzero(spatial_child[new_seg])
+    spatial_entries = pos[spatial_child[e_child]] if spatial_slots.shape[0] else None
+    for a in range(3):
+        q = order[a][kept_refs[order[a]]]
+        ent = first_entry[q]
+        s = e_side[ent]
+        new_order[a][new_off[e_child[ent]] + _side_ranks(s, group_start)] = pos[ent]
+        if spatial_entries is not None:
+            key = (new_seg[spatial_entries] << _SHIFT) + centroid_keys(new_box[:, spatial_entries], a)
+            new_order[a][spatial_slots] = spatial_entries[np.argsort(key, kind="stable")]
+    return new_ids, new_box, new_order, new_cnt
+
+
+def _assemble(levels, prims, n_triangles: int, refit: bool) -> BVH:
+    """Concatenate the per-level node arrays; with ``refit`` shrink inner boxes to their children."""
+    lo = np.concatenate([lv["lo"] for lv in levels]).astype(np.float32)
+    hi = np.concatenate([lv["hi"] for lv in levels]).astype(np.float32)
+    kid = np.concatenate([lv["kid"] for lv in levels])
+    sizes = [lv["kid"].shape[0] for lv in levels]
+    base = np.cumsum(sizes) - sizes
+    left = np.where(kid >= 0, np.repeat(base + sizes, sizes) + kid, -1)
+    if refit:
+        for b, s in zip(base[::-1], sizes[::-1]):
+            nodes = np.arange(b, b + s)
+            nodes = nodes[left[nodes] >= 0]
+            lo[nodes] = np.minimum(lo[left[nodes]], lo[left[nodes] + 1])
+            hi[nodes] = np.maximum(hi[left[nodes]], hi[left[nodes] + 1])
+    return BVH(lo=lo, hi=hi, left=left.astype(np.int32), right=np.where(left >= 0, left + 1, -1).astype(np.int32),
+               first=np.concatenate([lv["first"] for lv in levels]).astype(np.int32),
+               count=np.concatenate([lv["count"] for lv in levels]).astype(np.int32),
+               prim_index=np.concatenate(prims).astype(np.uint32), n_triangles=n_triangles)
+
+
+def check_options(name: str, options: dict) -> None:
+    if options["max_leaf_size"] < 1 or options["max_depth"] < 0:
+        raise ValueError(f"{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
+
+
+def finish(bvh: BVH, name: str, options: dict, depth: int, n_triangles: int, n_refs: int, t0: float) -> BVH:
+    """Fill in the bookkeeping every builder reports."""
+    bvh.builder = name
+    bvh.options = options
+    bvh.excluded = n_triangles - n_refs
+    bvh.depth = depth
+    bvh.sah_cost = sah_cost(bvh, options["node_cost"], options["triangle_cost"])
+    bvh.build_seconds = perf_counter() - t0
+    return bvh
+
+
+def build_sweep(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = 64,
+                node_cost: float = 1.0, triangle_cost: float = 1.0, progress=None) -> BVH:
+    """Build a BVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3) with full-sweep SAH.
+
+    Leaf and depth rules as in ``build_sah``: a node becomes a leaf when it
+    holds one triangle, or at most ``max_leaf_size`` and the SAH prefers a
+    leaf; splits whose larger side could not be finished within
+    ``max_depth`` levels are not considered. Triangles with non-finite
+    vertices are left out. ``progress(done, total)`` is called once per
+    level with the references placed in leaves so far.
+    """
+    t0 = perf_counter()
+    options = dict(max_leaf_size=int(max_leaf_size), max_depth=int(max_depth),
+                   node_cost=float(node_cost), triangle_cost=float(triangle_cost))
+    check_options("build_sweep", options)
+    n_triangles = int(np.shape(faces)[0])
+    ids, tri = triangle_bounds(vertices, faces)
+    n_refs = ids.shape[0]
+    leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
+    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
+        raise ValueError(
+            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
+            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
+    if n_refs == 0:
+        bvh, depth = _empty_bvh(n_triangles), 0
+        if progress is not None:
+            progress(0, 0)
+    else:
+        bvh, depth = build_levels(ids, np.ascontiguousarray(tri[:6]), n_triangles, options, progress)
+    return finish(bvh, "sweep", options, depth, n_triangles, n_refs, t0)
