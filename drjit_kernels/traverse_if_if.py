@@ -11,10 +11,11 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
-from .persistent import first_rays, load_ray
+from .lane_state import (ENTRYPOINT_SENTINEL, finish_and_fetch, output_buffers, results,
+                         start_traversal)
+from .persistent import first_rays
 from .syntax import syntax
 from .traversal_step import visit_node
-from .traverse_while_while import ENTRYPOINT_SENTINEL
 from .triangle_test import test_slot
 
 
@@ -27,46 +28,25 @@ def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack
     n = dr.width(rays[3])
     persistent = lanes > 0
     L = lanes if persistent else n
-    zero = dr.zeros(UInt32, L)
     counter = dr.zeros(UInt32, 1)
     rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
                                                                           triangle_test)
-
     hitT = Float(tmax)
     hitAddr = dr.full(Int32, -1, L)
-    nodeAddr = dr.select(valid, dr.zeros(Int32, L), ENTRYPOINT_SENTINEL)
+    stack = dr.alloc_local(Int32, stack_size)
+    nodeAddr, stackPtr = start_traversal(valid, stack, L)
     curLeaf = dr.zeros(Int32, L)
     triAddr = dr.zeros(Int32, L)
-    stackPtr = dr.zeros(UInt32, L)
-    stack = dr.alloc_local(Int32, stack_size)
-    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
-    nInner = dr.zeros(UInt32, L)
-    nLeaves = dr.zeros(UInt32, L)
-    nTris = dr.zeros(UInt32, L)
-    nIter = dr.zeros(UInt32, L)
-    outT = dr.zeros(Float, n if persistent else 1)
-    outAddr = dr.zeros(Int32, n if persistent else 1)
-    outStats = [dr.zeros(UInt32, n if persistent and stats else 1) for _ in range(4)]
+    nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
+    outputs = output_buffers(n, persistent, stats)
 
     while alive:
         if persistent:
             if (nodeAddr == ENTRYPOINT_SENTINEL) & (curLeaf >= 0):
-                had = rayIdx < n
-                dr.scatter(outT, hitT, rayIdx, had)
-                dr.scatter(outAddr, hitAddr, rayIdx, had)
-                if stats:
-                    for buf, c in zip(outStats, (nInner, nLeaves, nTris, nIter)):
-                        dr.scatter(buf, c, rayIdx, had)
-                    nInner, nLeaves, nTris, nIter = zero, zero, zero, zero
-                rayIdx = dr.scatter_inc(counter, zero)
-                alive = rayIdx < n
-                o, d, tmin, tmax, valid, idir, ood, setup = load_ray(rays, rayIdx, alive,
-                                                                     triangle_test)
-                hitT = Float(tmax)
-                hitAddr = Int32(-1)
-                stackPtr = UInt32(zero)
-                stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
-                nodeAddr = dr.select(valid, Int32(0), ENTRYPOINT_SENTINEL)
+                (rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup, hitT, hitAddr,
+                 nodeAddr, stackPtr, (nInner, nLeaves, nTris, nIter)) = finish_and_fetch(
+                    rays, counter, rayIdx, hitT, hitAddr, (nInner, nLeaves, nTris, nIter),
+                    outputs, stack, triangle_test, stats)
 
         step = (curLeaf >= 0) & (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL)
         if step:
@@ -111,12 +91,4 @@ def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack
         if not persistent:
             alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (curLeaf < 0)
 
-    counters = None
-    if persistent:
-        hitT, hitAddr = outT, outAddr
-        if stats:
-            counters = dict(zip(("inner_nodes", "leaves", "triangle_tests", "iterations"), outStats))
-    elif stats:
-        counters = {"inner_nodes": nInner, "leaves": nLeaves, "triangle_tests": nTris,
-                    "iterations": nIter}
-    return hitT, hitAddr, counters
+    return results(persistent, stats, hitT, hitAddr, (nInner, nLeaves, nTris, nIter), outputs)

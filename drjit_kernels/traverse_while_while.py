@@ -21,13 +21,12 @@ from __future__ import annotations
 import drjit as dr
 
 from .backend import backend
-from .persistent import first_rays, load_ray
+from .lane_state import (ENTRYPOINT_SENTINEL, finish_and_fetch, output_buffers, results,
+                         start_traversal)
+from .persistent import first_rays
 from .syntax import syntax
 from .traversal_step import visit_node
 from .triangle_test import test_slot
-
-#: bottom-of-stack marker of the 2012 kernels; never a valid node or leaf address.
-ENTRYPOINT_SENTINEL = 0x76543210
 
 
 @syntax
@@ -43,48 +42,27 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
     n = dr.width(rays[3])
     persistent = lanes > 0
     L = lanes if persistent else n
-    zero = dr.zeros(UInt32, L)
     counter = dr.zeros(UInt32, 1)
     rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
                                                                           triangle_test)
-
     hitT = Float(tmax)
     hitAddr = dr.full(Int32, -1, L)
-    nodeAddr = dr.select(valid, dr.zeros(Int32, L), ENTRYPOINT_SENTINEL)
+    stack = dr.alloc_local(Int32, stack_size)
+    nodeAddr, stackPtr = start_traversal(valid, stack, L)
     leafAddr = dr.zeros(Int32, L)       # parked leaves: < 0 holds one
     leafAddr2 = dr.zeros(Int32, L)
     curLeaf = dr.zeros(Int32, L)
     triAddr = dr.zeros(Int32, L)
-    stackPtr = dr.zeros(UInt32, L)
-    stack = dr.alloc_local(Int32, stack_size)
-    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
-    nInner = dr.zeros(UInt32, L)
-    nLeaves = dr.zeros(UInt32, L)
-    nTris = dr.zeros(UInt32, L)
-    nIter = dr.zeros(UInt32, L)
-    outT = dr.zeros(Float, n if persistent else 1)
-    outAddr = dr.zeros(Int32, n if persistent else 1)
-    outStats = [dr.zeros(UInt32, n if persistent and stats else 1) for _ in range(4)]
+    nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
+    outputs = output_buffers(n, persistent, stats)
 
     while alive:
         if persistent:
             if (nodeAddr == ENTRYPOINT_SENTINEL) & (leafAddr >= 0):
-                had = rayIdx < n
-                dr.scatter(outT, hitT, rayIdx, had)
-                dr.scatter(outAddr, hitAddr, rayIdx, had)
-                if stats:
-                    for buf, c in zip(outStats, (nInner, nLeaves, nTris, nIter)):
-                        dr.scatter(buf, c, rayIdx, had)
-                    nInner, nLeaves, nTris, nIter = zero, zero, zero, zero
-                rayIdx = dr.scatter_inc(counter, zero)
-                alive = rayIdx < n
-                o, d, tmin, tmax, valid, idir, ood, setup = load_ray(rays, rayIdx, alive,
-                                                                     triangle_test)
-                hitT = Float(tmax)
-                hitAddr = Int32(-1)
-                stackPtr = UInt32(zero)
-                stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, L)
-                nodeAddr = dr.select(valid, Int32(0), ENTRYPOINT_SENTINEL)
+                (rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup, hitT, hitAddr,
+                 nodeAddr, stackPtr, (nInner, nLeaves, nTris, nIter)) = finish_and_fetch(
+                    rays, counter, rayIdx, hitT, hitAddr, (nInner, nLeaves, nTris, nIter),
+                    outputs, stack, triangle_test, stats)
 
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
@@ -113,20 +91,19 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
                 nIter += 1
 
         # Leaves: the parked ones first, then the one in nodeAddr and any popped after it.
-        curLeaf = dr.zeros(Int32, L)
-        if leafAddr < 0:
-            curLeaf = leafAddr
-            leafAddr = leafAddr2
-            leafAddr2 = Int32(0)
-        elif nodeAddr < 0:
-            curLeaf = nodeAddr
-            nodeAddr = stack[stackPtr]
-            stackPtr -= 1
-        triAddr = ~curLeaf
-        if stats:
-            nLeaves += dr.select(curLeaf < 0, 1, 0)
-
-        while curLeaf < 0:
+        while (curLeaf < 0) | (leafAddr < 0) | (nodeAddr < 0):
+            if curLeaf >= 0:
+                if leafAddr < 0:
+                    curLeaf = leafAddr
+                    leafAddr = leafAddr2
+                    leafAddr2 = Int32(0)
+                else:
+                    curLeaf = nodeAddr
+                    nodeAddr = stack[stackPtr]
+                    stackPtr -= 1
+                triAddr = ~curLeaf
+                if stats:
+                    nLeaves += 1
             terminator, hit, tt = test_slot(triangle_test, tris, verts, UInt32(triAddr), o, d,
                                             tmin, hitT, setup)
             if stats:
@@ -142,29 +119,10 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
                     terminator = hit
             if terminator:
                 curLeaf = Int32(0)
-                if leafAddr < 0:
-                    curLeaf = leafAddr
-                    leafAddr = leafAddr2
-                    leafAddr2 = Int32(0)
-                elif nodeAddr < 0:
-                    curLeaf = nodeAddr
-                    nodeAddr = stack[stackPtr]
-                    stackPtr -= 1
-                triAddr = ~curLeaf
-                if stats:
-                    nLeaves += dr.select(curLeaf < 0, 1, 0)
             else:
                 triAddr += 3
 
         if not persistent:
             alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0)
 
-    counters = None
-    if persistent:
-        hitT, hitAddr = outT, outAddr
-        if stats:
-            counters = dict(zip(("inner_nodes", "leaves", "triangle_tests", "iterations"), outStats))
-    elif stats:
-        counters = {"inner_nodes": nInner, "leaves": nLeaves, "triangle_tests": nTris,
-                    "iterations": nIter}
-    return hitT, hitAddr, counters
+    return results(persistent, stats, hitT, hitAddr, (nInner, nLeaves, nTris, nIter), outputs)
