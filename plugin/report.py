@@ -70,5 +70,5 @@ def print_ablation(console, doc, base):
         for scene, ray_type in keys:
             b, x = rate.get((scene, ray_type, base)), rate.get((scene, ray_type, spec))
             cells.append(f"{b:.1f}" if spec == base and b else (f"{x / b:.2f}" if b and x else "-"))
-        table.add_row(spec if spec == base else spec[len(base) + 1:], *cells)
+        table.add_row(spec[len(base) + 1:] if spec.startswith(base + ":") else spec, *cells)
     console.print(table)
