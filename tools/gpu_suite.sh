@@ -12,8 +12,10 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$out/gpu
 cat "$out/gpu.txt"
 run() { python3 -m plugin.cli "$@" 2>&1 | grep -E '│|┃|wrote|best|error|Error|FAILED|failed|^[a-z_]+: ' || true; }
 if [ "$phase" = 1 ]; then
-    run bench sibenik crytek_sponza --variant cuda_ad_rgb --json "$out/bench_presets.json" \
-        --configs baseline,tesla,fermi,kepler,baseline:int_minmax=true,baseline:persistent=true,baseline:node_fetch=texture
+    for scene in sibenik crytek_sponza; do      # one file per scene: each lands even if time runs out
+        run bench $scene --variant cuda_ad_rgb --json "$out/bench_presets_$scene.json" \
+            --configs baseline,tesla,fermi,kepler,baseline:int_minmax=true
+    done
 else
     run bench sibenik crytek_sponza --variant cuda_ad_rgb --json "$out/ablation_baseline.json" \
         --configs baseline --ablate baseline
