@@ -18,11 +18,11 @@ from .device import device_name
 
 #: ``auto`` without a tuning result, per backend. LLVM: the baseline, the fastest preset in
 #: results/llvm/bench_presets.json (speculation only adds node visits where each lane
-#: decides alone). CUDA: the baseline with integer min/max, as the 2012 kernels' analogue
-#: measured equal or faster on an H100 (reference/ANCHORS.md); see results/cuda/.
+#: decides alone). CUDA: what ``travlab tune`` found on an H100 (results/cuda/tune.json):
+#: the if-if loop with integer min/max.
 DEFAULT_AUTO = {
     "llvm": {},
-    "cuda": {"int_minmax": True},
+    "cuda": {"loop": "if_if", "int_minmax": True},
 }
 
 
@@ -63,5 +63,8 @@ def store(flags: dict, result: dict, backend_name: str | None = None) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tuning.", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=1)
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
     os.replace(tmp, path)
     return path

@@ -143,16 +143,19 @@ class SceneSetup:
         return self.accels[key]
 
 
-_last_setup = {}
+_setups = {}
+#: scenes whose set-up is kept between calls (tune alternates between its scenes).
+KEEP_SETUPS = 2
 
 
 def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
     key = (str(ref.xml_path), dk.backend().name, opts.resolution, opts.spp2, opts.sort,
            opts.batch_size, opts.ao_radius, opts.builder, opts.skip_unsupported,
            tuple(opts.ray_types))
-    if key in _last_setup:
-        return _last_setup[key]
-    _last_setup.clear()
+    if key in _setups:
+        return _setups[key]
+    while len(_setups) >= KEEP_SETUPS:
+        _setups.pop(next(iter(_setups)))
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)
     soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported)
@@ -175,7 +178,7 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
     if {"ao", "diffuse"} & set(opts.ray_types):
         progress.stage(f"{ref.name}: generating secondary rays")
         setup.sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
-    _last_setup[key] = setup
+    _setups[key] = setup
     return setup
 
 

@@ -53,8 +53,8 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
             all_rows.extend(rows)
             scored = sorted(((score(rows, spec), spec, trial) for spec, trial in candidates),
                             key=lambda x: -x[0])
-            log(f"{flag}: " + ", ".join(f"{spec.split(':')[-1] if ':' in spec else spec} "
-                                        f"{s:.2f}" for s, spec, _ in scored))
+            log(f"{flag}: " + ", ".join(f"{flag}={str(trial[flag]).lower()} {s:.2f}"
+                                        for s, _, trial in scored))
             top_score, _, top = scored[0]
             if top != best and (best_score is None or top_score > best_score * 1.01):
                 best, changed = {k: v for k, v in top.items() if v != getattr(TraversalConfig(), k)}, True
