@@ -17,124 +17,124 @@ is cheaper ("reference unsplitting", section 4.4 of the paper), each
 straddler judged against the side boxes and counts of the full split.
 
 All nodes of a level are searched at once; the Python loops run over
-levels, bin classes, axes and chunks of nodes, never over nodes or
-triangles. Nodes with few references are binned with fewer than
-``spatial_bins`` bins (``spatial_bin_count``), which keeps the cost of the
-search proportional to the references rather than to nodes times bins.
+levels, axes, bin counts and chunks of nodes, never over nodes or
+triangles. The original bins every node 128 times per axis; here a node
+gets at most ``spatial_bins`` (128) bins, fewer where its references are
+large relative to it (``SpatialSplits._bin_counts``), so that a reference
+spans about ``slabs_per_ref`` bins. That keeps the clipping work
+proportional to the references rather than to nodes times bins; on
+crytek_sponza it costs 0.3 % in SAH against 128 bins everywhere, for an
+eighth of the time.
 """
 
 from __future__ import annotations
 
-from time import perf_counter
-
 import numpy as np
 
-from .build_sah import _empty_bvh, half_area, triangle_bounds
+from .build_sah import half_area
 from .bvh import BVH
-from .build_sweep import _neg_areas, _running_min, build_levels, check_options, finish, sortable, unsortable
+from .build_sweep import _neg_areas, _running_min, build_top_down, sortable, unsortable
 
 _CHUNK_CELLS = 1 << 21
 _CHUNK_REFS = 1 << 20
-_CHUNK_PIECES = 1 << 20
-_EMPTY_KEY = int(sortable(np.array([np.inf], np.float32))[0])
+_CHUNK_PIECES = 1 << 15
+_CHUNK_SLABS = 1 << 15
 _FIXUP_STEPS = 2
 
 
-def spatial_bin_count(cnt: np.ndarray, max_bins: int, min_bins: int) -> np.ndarray:
-    """Bins per node: the power of two at or above twice its references, within [min_bins, max_bins]."""
-    p = np.left_shift(1, np.ceil(np.log2(np.maximum(2 * cnt, 1))).astype(np.int64))
-    return np.clip(p, min(min_bins, max_bins), max_bins)
+def _round_down(x: np.ndarray) -> np.ndarray:
+    """float64 -> float32 no larger than ``x`` (within 2^-21 relative)."""
+    return (x - np.abs(x) * 2.0 ** -22).astype(np.float32)
 
 
-def _outward(lo64: np.ndarray, hi64: np.ndarray):
-    """float64 bounds rounded outward to float32."""
-    lo = lo64.astype(np.float32)
-    hi = hi64.astype(np.float32)
-    with np.errstate(invalid="ignore"):
-        down = lo > lo64
-        up = hi < hi64
-    lo[down] = np.nextafter(lo[down], np.float32(-np.inf))
-    hi[up] = np.nextafter(hi[up], np.float32(np.inf))
-    return lo, hi
+def _round_up(x: np.ndarray) -> np.ndarray:
+    """float64 -> float32 no smaller than ``x``."""
+    return (x + np.abs(x) * 2.0 ** -22).astype(np.float32)
 
 
-def _sorted_corners(tri: np.ndarray, axis: int):
-    """The corners of triangles (Q, 3, 3) ordered along ``axis``: low, middle, high (float64)."""
-    x = tri[:, :, axis]
-    low = np.argmin(x, axis=1)
-    high = 2 - np.argmax(x[:, ::-1], axis=1)
-    mid = 3 - low - high
-    rows = np.arange(tri.shape[0])
-    return (tri[rows, low].astype(np.float64), tri[rows, mid].astype(np.float64),
-            tri[rows, high].astype(np.float64))
+def corner_order(tri: np.ndarray) -> np.ndarray:
+    """Per axis and triangle (3, M, 3) uint8: its corners from low to high along the axis."""
+    out = np.empty((3, tri.shape[0], 3), np.uint8)
+    for axis in range(3):
+        x = tri[:, :, axis]
+        low = np.argmin(x, axis=1)
+        high = 2 - np.argmax(x[:, ::-1], axis=1)
+        out[axis] = np.stack([low, 3 - low - high, high], axis=1)
+    return out
 
 
-def clip_to_slabs(tri: np.ndarray, axis: int, planes: np.ndarray, counts: np.ndarray, ref: np.ndarray):
+def _slopes(corner, axis: int, coords):
+    """d(point)/d(x_axis) on ``coords`` along the long edge and the two short ones: (3 edges, 2, Q) float64.
+
+    0 where an edge has no extent along ``axis`` (no plane strictly inside crosses it).
+    """
+    x = corner[:, axis]
+    run = np.stack([x[2] - x[0], x[1] - x[0], x[2] - x[1]])[:, None]
+    c = corner[:, coords]
+    rise = np.stack([c[2] - c[0], c[1] - c[0], c[2] - c[1]])
+    return np.divide(rise, run, out=np.zeros_like(rise), where=run > 0)
+
+
+def clip_to_slabs(corner: np.ndarray, axis: int, planes: np.ndarray, counts: np.ndarray, ref: np.ndarray):
     """Boxes of triangles cut into slabs along ``axis``: exact triangle-plane clipping.
 
-    Triangle q (``tri`` (Q, 3, 3), reference box ``ref[:, q]``) is cut by
-    ``counts[q]`` >= 1 increasing planes (``planes``, flat, triangle by
-    triangle), each strictly inside the reference's extent on ``axis``.
-    Returns the boxes (6, sum(counts + 1)) float32 of its counts[q] + 1
-    slabs, slab by slab, intersected with the reference box.
+    Triangle q (``corner`` (3 corners, 3, Q) ordered low to high along
+    ``axis``, reference box ``ref[:, q]``) is cut by the ``counts[q]`` >= 1
+    increasing float32 planes ``planes[q, :counts[q]]`` (``planes`` (Q, K),
+    NaN beyond), each strictly inside the reference's extent on ``axis``.
+    Returns the boxes (6, Q, K + 1) float32 of its slabs, slab s between
+    planes s - 1 and s, intersected with the reference box; slabs beyond
+    counts[q] hold garbage.
 
     A plane strictly inside a triangle's extent crosses its long edge and
     one short edge; the part of the triangle in a slab is bounded by the
-    cross-sections at its two planes and the corners between them, so each
-    cross-section is computed once and shared by the two slabs beside it.
-    Bounds are computed in float64 and rounded outward to float32.
+    cross-sections at its two planes and the corners between them. Each
+    cross-section is computed once (float64, rounded outward to float32,
+    clamped to the reference box) and shared by the two slabs beside it: a
+    triangle's entries are its low corner, its cross-sections and its high
+    corner, and slab s lies between entries s and s + 1. The middle corner
+    is added to the one slab holding it.
     """
-    low, mid, high = _sorted_corners(tri, axis)
+    q_n, k = planes.shape
+    c64 = corner.astype(np.float64)
     u, w = (axis + 1) % 3, (axis + 2) % 3
-    owner = np.repeat(np.arange(tri.shape[0]), counts)
+    slope = _slopes(c64, axis, [u, w])
     c = planes.astype(np.float64)
-    lo_o, mid_o, high_o = low[owner], mid[owner], high[owner]
-    x0, xm, x1 = lo_o[:, axis], mid_o[:, axis], high_o[:, axis]
-    first = c < xm
-    a = np.where(first[:, None], lo_o, mid_o)
-    b = np.where(first[:, None], mid_o, high_o)
-    xa = np.where(first, x0, xm)
-    xb = np.where(first, xm, x1)
-    t_long = (c - x0) / (x1 - x0)
-    t_short = (c - xa) / (xb - xa)
-    cross = np.empty((4, owner.shape[0] + 1))
-    for k, j in enumerate((u, w)):
-        p_long = lo_o[:, j] + t_long * (high_o[:, j] - lo_o[:, j])
-        p_short = a[:, j] + t_short * (b[:, j] - a[:, j])
-        np.minimum(p_long, p_short, out=cross[2 * k, :-1])
-        np.maximum(p_long, p_short, out=cross[2 * k + 1, :-1])
-    cross[0::2, -1] = np.inf
-    cross[1::2, -1] = -np.inf
-
-    slabs = counts + 1
-    s_owner = np.repeat(np.arange(tri.shape[0]), slabs)
-    start = np.cumsum(counts) - counts
-    rank = np.arange(s_owner.shape[0]) - np.repeat(np.cumsum(slabs) - slabs, slabs)
-    last = rank == counts[s_owner]
-    none = owner.shape[0]
-    left = np.where(rank > 0, start[s_owner] + rank - 1, none)
-    right = np.where(last, none, start[s_owner] + rank)
-    c_ext = np.append(c, np.nan)
-    c_left = np.where(rank > 0, c_ext[left], -np.inf)
-    c_right = np.where(last, np.inf, c_ext[right])
-    xm_s = mid[s_owner, axis]
-    mid_in = (c_left < xm_s) & (xm_s < c_right)
-    is_first = rank == 0
-    out = np.empty((6, s_owner.shape[0]), np.float32)
-    r = ref[:, s_owner]
-    for k, j in enumerate((u, w)):
-        lo = np.minimum(cross[2 * k, left], cross[2 * k, right])
-        hi = np.maximum(cross[2 * k + 1, left], cross[2 * k + 1, right])
-        for corner, inside in ((low, is_first), (high, last), (mid, mid_in)):
-            v = corner[s_owner, j]
-            np.minimum(lo, np.where(inside, v, np.inf), out=lo)
-            np.maximum(hi, np.where(inside, v, -np.inf), out=hi)
-        lo32, hi32 = _outward(lo, hi)
-        np.maximum(lo32, r[j], out=out[j])
-        np.minimum(hi32, r[3 + j], out=out[3 + j])
-    np.maximum(c_left, r[axis], out=out[axis], casting="unsafe")
-    np.minimum(c_right, r[3 + axis], out=out[3 + axis], casting="unsafe")
+    d_low = c - c64[0, axis][:, None]
+    d_mid = c - c64[1, axis][:, None]
+    upper = d_mid >= 0
+    rows = np.arange(q_n)
+    mid_slab = np.count_nonzero(d_mid < 0, axis=1)
+    end = counts + 1
+    out = np.empty((6, q_n, k + 1), np.float32)
+    entry = np.empty((q_n, k + 2), np.float32)
+    with np.errstate(invalid="ignore"):
+        for jj, j in enumerate((u, w)):
+            p_long = c64[0, j][:, None] + d_low * slope[0, jj][:, None]
+            p_short = c64[1, j][:, None] + d_mid * (slope[1, jj][:, None] + upper * (slope[2, jj] - slope[1, jj])[:, None])
+            for bound, f, rounded, clamp in ((j, np.fmin, _round_down, np.maximum),
+                                             (3 + j, np.fmax, _round_up, np.minimum)):
+                r = ref[bound]
+                entry[:, 1:k + 1] = clamp(rounded(f(p_long, p_short)), r[:, None])
+                entry[:, 0] = clamp(corner[0, j], r)
+                entry[rows, end] = clamp(corner[2, j], r)
+                o = out[bound]
+                f(entry[:, :-1], entry[:, 1:], out=o)
+                o[rows, mid_slab] = f(o[rows, mid_slab], clamp(corner[1, j], r))
+    entry[:, 1:k + 1] = planes
+    entry[:, 0] = ref[axis]
+    entry[rows, end] = ref[3 + axis]
+    out[axis] = entry[:, :-1]
+    out[3 + axis] = entry[:, 1:]
     return out
+
+
+def _clamp_empty(keys: np.ndarray) -> np.ndarray:
+    """``sortable`` (lo, -hi) boxes with each empty extent (lo > hi) made 0, so that it adds no area."""
+    lo, hi = unsortable(keys[:3]), -unsortable(keys[3:])
+    empty = lo > hi
+    lo[empty] = hi[empty] = 0.0
+    return np.concatenate([sortable(lo), sortable(-hi)])
 
 
 def _bins(x, planes, base, estimate, nb, upper: bool):
@@ -181,18 +181,36 @@ class SpatialSplits:
     """The spatial split search and execution that ``build_levels`` calls per level."""
 
     def __init__(self, vertices, faces, root_box, options):
-        self.tri = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)]
+        tri = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)]
+        self.order = corner_order(tri)
+        self.corner_coords = np.ascontiguousarray(tri.reshape(-1, 3).T)
         self.min_overlap = options["alpha"] * float(half_area(root_box.astype(np.float64)))
         self.max_bins = options["spatial_bins"]
         self.min_bins = options["min_spatial_bins"]
+        self.slabs_per_ref = options["slabs_per_ref"]
         self.max_level = options["max_spatial_depth"]
         self.unsplit = options["unsplit"]
-        self.stats = dict(candidates=0, spatial=0, straddlers=0, unsplit=0)
+
+    def _corners(self, tri_ids, axis):
+        """Corners (3, 3, Q) float32 of triangles ``tri_ids``, low to high along ``axis``."""
+        rows = 3 * tri_ids.astype(np.int64)
+        order = self.order[axis][tri_ids]
+        out = np.empty((3, 3, tri_ids.shape[0]), np.float32)
+        for k in range(3):
+            corner = rows + order[:, k]
+            for j in range(3):
+                out[k, j] = self.corner_coords[j][corner]
+        return out
 
     # -- search -------------------------------------------------------------------------------
 
-    def find(self, level, ids, box, seg, off, cnt, node_box, lbox, rbox, limit, active):
-        """Per node the best spatial split's cost A_L N_L + A_R N_R (inf where none) and the plan."""
+    def find(self, level, ids, box, seg, off, cnt, node_box, lbox, rbox, bound, limit, active):
+        """Per node the best spatial split's cost A_L N_L + A_R N_R and the plan.
+
+        ``lbox``, ``rbox`` are the boxes and ``bound`` the cost of each
+        node's best object split; the cost is inf where no spatial split is
+        allowed or none beats ``bound``.
+        """
         n = cnt.shape[0]
         self._ids = ids
         cost = np.full(n, np.inf)
@@ -203,89 +221,168 @@ class SpatialSplits:
         e = np.maximum(overlap[3:].astype(np.float64) - overlap[:3], 0.0)
         overlap_area = e[0] * e[1] + e[2] * (e[0] + e[1])
         cand = active & (overlap_area >= self.min_overlap) & (overlap_area > 0)
-        self.stats["candidates"] += int(cand.sum())
-        nb_all = spatial_bin_count(cnt, self.max_bins, self.min_bins)
-        for nb in np.unique(nb_all[cand]):
-            nodes = np.flatnonzero(cand & (nb_all == nb))
-            csum = np.cumsum(cnt[nodes])
-            start = 0
-            while start < nodes.shape[0]:
-                stop = min(nodes.shape[0], start + max(1, _CHUNK_CELLS // int(nb)))
-                base_refs = csum[start - 1] if start else 0
-                stop = max(start + 1, min(stop, int(np.searchsorted(csum, base_refs + _CHUNK_REFS, "right"))))
-                self._find_chunk(nodes[start:stop], int(nb), box, off, cnt, node_box, limit, cost, plan)
-                start = stop
+        nodes_all = np.flatnonzero(cand)
+        best_cost = np.full((3, n), np.inf)
+        best_pos = np.zeros((3, n), np.float32)
+        for a in range(3):
+            nb_all = self._bin_counts(a, nodes_all, box, off, cnt, node_box)
+            for nb in np.unique(nb_all):
+                nodes = nodes_all[nb_all == nb]
+                csum = np.cumsum(cnt[nodes])
+                start = 0
+                while start < nodes.shape[0]:
+                    stop = min(nodes.shape[0], start + max(1, _CHUNK_CELLS // int(nb)))
+                    base_refs = csum[start - 1] if start else 0
+                    stop = max(start + 1, min(stop, int(np.searchsorted(csum, base_refs + _CHUNK_REFS, "right"))))
+                    chunk = nodes[start:stop]
+                    best_cost[a, chunk], best_pos[a, chunk] = self._find_axis(a, chunk, int(nb), box, off, cnt,
+                                                                               node_box, limit, bound)
+                    start = stop
+        axis = np.argmin(best_cost, axis=0)
+        cols = np.arange(n)
+        cost[:] = best_cost[axis, cols]
+        plan["axis"][:] = axis
+        plan["pos"][:] = best_pos[axis, cols]
         return cost, plan
 
-    def _find_chunk(self, nodes, nb, box, off, cnt, node_box, limit, cost, plan):
-        """Bin and sweep the nodes ``nodes`` (one bin count ``nb``) on all three axes."""
+    def _bin_counts(self, a, nodes, box, off, cnt, node_box):
+        """Bins per node on axis ``a``, so that a node's references span about ``slabs_per_ref`` bins each.
+
+        A reference of extent e in a node of extent E spans about
+        1 + nb * e / E of nb bins, so nb = (slabs_per_ref - 1) / mean(e / E)
+        bounds the clipping work by the references, not by nodes times bins.
+        Rounded up to a power of two within [min_spatial_bins, spatial_bins].
+        """
+        if nodes.shape[0] == 0:
+            return np.zeros(0, np.int64)
+        c_nodes = cnt[nodes]
+        starts = np.cumsum(c_nodes) - c_nodes
+        refs = np.repeat(off[nodes] - starts, c_nodes) + np.arange(int(c_nodes.sum()))
+        extent = node_box[3 + a, nodes].astype(np.float64) - node_box[a, nodes]
+        size = box[3 + a, refs].astype(np.float64) - box[a, refs]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mean = np.add.reduceat(size, starts) / (c_nodes * extent)
+            want = (self.slabs_per_ref - 1.0) / mean
+        want = np.where(np.isfinite(want), want, 2.0 * self.max_bins)
+        p = np.left_shift(1, np.ceil(np.log2(np.clip(want, 1.0, 2.0 * self.max_bins))).astype(np.int64))
+        return np.clip(p, min(self.min_bins, self.max_bins), self.max_bins)
+
+    def _find_axis(self, a, nodes, nb, box, off, cnt, node_box, limit, bound):
+        """Bin the nodes ``nodes`` (``nb`` bins) on axis ``a`` and sweep the bin planes.
+
+        Returns the best plane's cost A_L N_L + A_R N_R per node (inf where
+        none is allowed or none can beat ``bound``, the node's best object
+        split) and its position. Clipping is the expensive part, so a lower
+        bound comes first: bins holding only the references that stay in
+        one bin and the extreme corners of the others. Nodes where no
+        plane's bound beats ``bound`` are not clipped; that changes no
+        result, since their spatial split would lose anyway.
+        """
         m = nodes.shape[0]
         c_nodes = cnt[nodes]
         local = np.repeat(np.arange(m), c_nodes)
         refs = np.repeat(off[nodes] - (np.cumsum(c_nodes) - c_nodes), c_nodes) + np.arange(local.shape[0])
-        origin = node_box[:3, nodes].astype(np.float64)
-        extent = node_box[3:, nodes].astype(np.float64) - origin
-        j = np.arange(nb + 1)
-        planes = (origin[:, :, None] + extent[:, :, None] * (j / nb)).astype(np.float32)
-        planes[:, :, 0], planes[:, :, nb] = -np.inf, np.inf
-        best_cost = np.full((3, m), np.inf)
-        best_plane = np.zeros((3, m), np.int64)
+        origin = node_box[a, nodes].astype(np.float64)
+        extent = node_box[3 + a, nodes].astype(np.float64) - origin
+        planes = (origin[:, None] + extent[:, None] * (np.arange(nb + 1) / nb)).astype(np.float32)
+        planes[:, 0], planes[:, nb] = -np.inf, np.inf
         cols = np.arange(m)
         n_max = np.minimum(c_nodes - 1, limit)
-        for a in range(3):
-            flat = planes[a].ravel()
-            base = local * (nb + 1)
-            rlo, rhi = box[a, refs], box[3 + a, refs]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                scale = np.where(extent[a] > 0, nb / extent[a], 0.0)
-            est_lo = np.floor((rlo - origin[a, local]) * scale[local]).astype(np.int64)
-            est_hi = np.floor((rhi - origin[a, local]) * scale[local]).astype(np.int64)
-            flat_axis = ~(extent[a] > 0)[local]
-            est_lo[flat_axis] = est_hi[flat_axis] = 0
-            b1 = _bins(rhi, flat, base, est_hi, nb, upper=True)
-            b0 = np.minimum(_bins(rlo, flat, base, est_lo, nb, upper=False), b1)
-            b0[flat_axis] = b1[flat_axis] = 0
-            bins = np.full((6, nb * m), _EMPTY_KEY, np.int32)
-            self._fill_bins(bins, a, nb, m, local, refs, b0, b1, box, planes[a])
-            entries = np.bincount(b0 * m + local, minlength=nb * m).reshape(nb, m)
-            exits = np.bincount(b1 * m + local, minlength=nb * m).reshape(nb, m)
-            prefix, suffix = _running_min(bins.reshape(6, nb, m), m >= 32)
-            n_left = np.cumsum(entries, axis=0)[:-1]
-            n_right = np.cumsum(exits[::-1], axis=0)[::-1][1:]
-            with np.errstate(invalid="ignore", over="ignore"):
-                c = _neg_areas(prefix[:, :-1], np.float64) * n_left + _neg_areas(suffix[:, 1:], np.float64) * n_right
-            bad = (n_left < 1) | (n_right < 1) | (n_left > n_max) | (n_right > n_max) | ~(extent[a] > 0)
-            c[bad] = np.inf
-            i = np.argmin(c, axis=0)
-            best_cost[a], best_plane[a] = c[i, cols], i + 1
-        axis = np.argmin(best_cost, axis=0)
-        cost[nodes] = best_cost[axis, cols]
-        plan["axis"][nodes] = axis
-        plan["pos"][nodes] = planes[axis, cols, best_plane[axis, cols]]
+        flat = planes.ravel()
+        base = local * (nb + 1)
+        rlo, rhi = box[a, refs], box[3 + a, refs]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(extent > 0, nb / extent, 0.0)
+        est_lo = np.floor((rlo - origin[local]) * scale[local]).astype(np.int64)
+        est_hi = np.floor((rhi - origin[local]) * scale[local]).astype(np.int64)
+        flat_axis = ~(extent > 0)[local]
+        est_lo[flat_axis] = est_hi[flat_axis] = 0
+        b1 = _bins(rhi, flat, base, est_hi, nb, upper=True)
+        b0 = np.minimum(_bins(rlo, flat, base, est_lo, nb, upper=False), b1)
+        b0[flat_axis] = b1[flat_axis] = 0
+        entries = np.bincount(b0 * m + local, minlength=nb * m).reshape(nb, m)
+        exits = np.bincount(b1 * m + local, minlength=nb * m).reshape(nb, m)
+        n_left = np.cumsum(entries, axis=0)[:-1]
+        n_right = np.cumsum(exits[::-1], axis=0)[::-1][1:]
+        bad = (n_left < 1) | (n_right < 1) | (n_left > n_max) | (n_right > n_max) | ~(extent > 0)
 
-    def _fill_bins(self, bins, a, nb, m, local, refs, b0, b1, box, planes):
-        """Grow each bin's box (``sortable`` lo, -hi, cells bin * m + node) by the clipped references."""
+        def sweep(boxes, empty_is_point=False):
+            keys = np.concatenate([sortable(boxes[:3, :-1]), sortable(-boxes[3:, :-1])])
+            prefix, suffix = _running_min(keys.reshape(6, nb, m), m >= 32)
+            if empty_is_point:
+                prefix, suffix = _clamp_empty(prefix[:, :-1]), _clamp_empty(suffix[:, 1:])
+            else:
+                prefix, suffix = prefix[:, :-1], suffix[:, 1:]
+            with np.errstate(invalid="ignore", over="ignore"):
+                c = _neg_areas(prefix, np.float64) * n_left + _neg_areas(suffix, np.float64) * n_right
+            c[bad] = np.inf
+            return c
+
+        bins = np.empty((6, nb * m + 1), np.float32)
+        bins[:3], bins[3:] = np.inf, -np.inf
         single = b0 == b1
         cells = b0[single] * m + local[single]
+        rs = refs[single]
         for k in range(6):
-            vals = sortable(box[k, refs[single]] if k < 3 else -box[k, refs[single]])
-            np.minimum.at(bins[k], cells, vals)
+            (np.minimum if k < 3 else np.maximum).at(bins[k], cells, box[k, rs])
         multi = np.flatnonzero(~single)
-        step = max(1, _CHUNK_PIECES // 8)
-        for first in range(0, multi.shape[0], step):
-            q = multi[first:first + step]
-            counts = b1[q] - b0[q]
-            owner = np.repeat(np.arange(q.shape[0]), counts)
-            plane = b0[q][owner] + 1 + np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-            r = refs[q]
-            piece = clip_to_slabs(self.tri[self._ids[r]], a, planes[local[q][owner], plane], counts, box[:, r])
-            slabs = counts + 1
-            s_owner = np.repeat(np.arange(q.shape[0]), slabs)
-            k_bin = b0[q][s_owner] + np.arange(s_owner.shape[0]) - np.repeat(np.cumsum(slabs) - slabs, slabs)
-            keep = (piece[:3] <= piece[3:]).all(axis=0)
-            cells = (k_bin * m + local[q][s_owner])[keep]
-            for k in range(6):
-                np.minimum.at(bins[k], cells, sortable(piece[k, keep] if k < 3 else -piece[k, keep]))
+        if multi.shape[0]:
+            lower = bins.copy()
+            self._add_corners(lower, a, m, local[multi], refs[multi], b0[multi], b1[multi], box)
+            hopeful = (sweep(lower, empty_is_point=True) < bound[nodes]).any(axis=0)
+            multi = multi[hopeful[local[multi]]]
+            self._add_pieces(bins, a, nb, m, local[multi], refs[multi], b0[multi], b1[multi], box, flat)
+        else:
+            hopeful = np.ones(m, bool)
+        c = sweep(bins)
+        i = np.argmin(c, axis=0)
+        return np.where(hopeful, c[i, cols], np.inf), planes[cols, i + 1]
+
+    def _add_corners(self, bins, a, m, local, refs, b0, b1, box):
+        """Grow bins (6, nb * m + 1) by the lowest and highest corner along ``a`` of references ``refs``.
+
+        Where such a corner lies in the reference's box it lies in the
+        reference's piece of its first (last) bin, so the bins stay below the
+        clipped ones.
+        """
+        tri = self._ids[refs].astype(np.int64)
+        order = self.order[a][tri]
+        ref_box = box[:, refs]
+        for k, b in ((0, b0), (2, b1)):
+            p = self.corner_coords[:, 3 * tri + order[:, k]]
+            inside = (p[0] >= ref_box[0]) & (p[0] <= ref_box[3])
+            for j in (1, 2):
+                inside &= (p[j] >= ref_box[j]) & (p[j] <= ref_box[3 + j])
+            inside = np.flatnonzero(inside)
+            cell = b[inside] * m + local[inside]
+            for c in range(6):
+                (np.minimum if c < 3 else np.maximum).at(bins[c], cell, p[c % 3, inside])
+
+    def _add_pieces(self, bins, a, nb, m, local, refs, b0, b1, box, flat):
+        """Grow bins (6, nb * m + 1), cell bin * m + node, by the pieces of references spanning several bins.
+
+        A piece that comes out empty (the triangle leaves the reference box
+        inside that bin) still adds its clamped bounds; that can only
+        overestimate a bin, within the reference's box.
+        """
+        counts = b1 - b0
+        width = np.left_shift(1, np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64))
+        for k in np.unique(width):
+            group = np.flatnonzero(width == k)
+            step = max(1, _CHUNK_SLABS // int(k + 1))
+            for first in range(0, group.shape[0], step):
+                g = group[first:first + step]
+                cq, lq, bq = counts[g], local[g], b0[g]
+                t = np.arange(k)
+                plane = flat[(lq * (nb + 1) + bq + 1)[:, None] + np.minimum(t, cq[:, None] - 1)]
+                plane[t >= cq[:, None]] = np.nan
+                r = refs[g]
+                piece = clip_to_slabs(self._corners(self._ids[r], a), a, plane, cq, box[:, r])
+                slab = np.arange(k + 1)
+                cells = np.where(slab <= cq[:, None], (bq[:, None] + slab) * m + lq[:, None], nb * m).ravel()
+                with np.errstate(invalid="ignore"):
+                    for c in range(6):
+                        (np.minimum if c < 3 else np.maximum).at(bins[c], cells, piece[c].ravel())
 
     # -- execution ----------------------------------------------------------------------------
 
@@ -324,8 +421,6 @@ class SpatialSplits:
             side[refs[failed[seg[refs]]]] = 2
             keep = ~failed[seg[st]]
             st, lp, rp = st[keep], lp[:, keep], rp[:, keep]
-        self.stats["spatial"] += int(nodes.sum() - failed.sum())
-        self.stats["straddlers"] += int(st.shape[0])
         return side, np.stack([lp, rp]), failed
 
     def _pieces(self, tri_ids, axis, pos, ref_box):
@@ -336,9 +431,9 @@ class SpatialSplits:
             idx = np.flatnonzero(axis == a)
             for s in range(0, idx.shape[0], _CHUNK_PIECES):
                 q = idx[s:s + _CHUNK_PIECES]
-                pieces = clip_to_slabs(self.tri[tri_ids[q]], a, pos[q], np.ones(q.shape[0], np.int64),
-                                       ref_box[:, q])
-                lp[:, q], rp[:, q] = pieces[:, 0::2], pieces[:, 1::2]
+                pieces = clip_to_slabs(self._corners(tri_ids[q], a), a, pos[q][:, None],
+                                       np.ones(q.shape[0], np.int64), ref_box[:, q])
+                lp[:, q], rp[:, q] = pieces[:, :, 0], pieces[:, :, 1]
         return lp, rp
 
     def _unsplit(self, side, st, lp, rp, refs, box, seg, n):
@@ -368,51 +463,33 @@ class SpatialSplits:
         side[st[go_left]] = 0
         side[st[go_right]] = 1
         keep = ~(go_left | go_right)
-        self.stats["unsplit"] += int((~keep).sum())
         return st[keep], lp[:, keep], rp[:, keep]
 
 
 def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = 64, node_cost: float = 1.0,
                triangle_cost: float = 1.0, alpha: float = 1e-5, spatial_bins: int = 128,
-               min_spatial_bins: int = 128, max_spatial_depth: int = 48, unsplit: bool = False,
-               progress=None) -> BVH:
+               min_spatial_bins: int = 8, slabs_per_ref: float = 3.0, max_spatial_depth: int = 48,
+               unsplit: bool = True, progress=None) -> BVH:
     """Build an SBVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3).
 
-    Object splits and leaves as in ``build_sweep``; spatial splits are tried
-    at nodes above ``max_spatial_depth`` (48 as in the original builder)
-    whose best object split's children overlap by at least ``alpha`` times
-    the root's surface area, with up to ``spatial_bins`` bins per axis (at
-    least ``min_spatial_bins``, for nodes with few references fewer). A
-    spatial split whose larger side could not be finished within
-    ``max_depth`` levels is not considered. References may be duplicated, so
-    ``prim_index`` can list a triangle in several leaves; every triangle with
-    finite vertices is listed at least once. ``progress(done, total)`` is
-    called per level with the references placed in leaves and the current
-    total.
+    Leaves and object splits as in ``build_sweep``. Spatial splits are tried
+    at levels below ``max_spatial_depth`` (48, as in the original builder)
+    in nodes whose best object split's children overlap by at least
+    ``alpha`` times the root's surface area, with between
+    ``min_spatial_bins`` and ``spatial_bins`` bins per axis (see the module
+    docstring); ``unsplit`` turns reference unsplitting on. A spatial split
+    whose larger side could not be finished within ``max_depth`` levels is
+    not considered. References may be duplicated, so ``prim_index`` can list
+    a triangle in several leaves; every triangle with finite vertices is
+    listed at least once. ``progress(done, total)`` is called per level with
+    the references placed in leaves and their current total.
     """
-    t0 = perf_counter()
     options = dict(max_leaf_size=int(max_leaf_size), max_depth=int(max_depth), node_cost=float(node_cost),
                    triangle_cost=float(triangle_cost), alpha=float(alpha), spatial_bins=int(spatial_bins),
-                   min_spatial_bins=int(min_spatial_bins), max_spatial_depth=int(max_spatial_depth),
-                   unsplit=bool(unsplit))
-    check_options("build_sbvh", options)
-    if options["spatial_bins"] < 2 or options["min_spatial_bins"] < 2:
-        raise ValueError(f"build_sbvh needs spatial_bins >= 2 and min_spatial_bins >= 2, got {options}")
-    n_triangles = int(np.shape(faces)[0])
-    ids, tri = triangle_bounds(vertices, faces)
-    n_refs = ids.shape[0]
-    leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
-    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
-        raise ValueError(
-            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
-            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
-    if n_refs == 0:
-        bvh, depth = _empty_bvh(n_triangles), 0
-        if progress is not None:
-            progress(0, 0)
-    else:
-        box = np.ascontiguousarray(tri[:6])
-        root = np.concatenate([box[:3].min(axis=1), box[3:].max(axis=1)])
-        spatial = SpatialSplits(vertices, faces, root, options)
-        bvh, depth = build_levels(ids, box, n_triangles, options, progress, spatial)
-    return finish(bvh, "sbvh", options, depth, n_triangles, n_refs, t0)
+                   min_spatial_bins=int(min_spatial_bins), slabs_per_ref=float(slabs_per_ref),
+                   max_spatial_depth=int(max_spatial_depth), unsplit=bool(unsplit))
+    if options["spatial_bins"] < 2 or options["min_spatial_bins"] < 2 or not options["slabs_per_ref"] > 1:
+        raise ValueError(f"build_sbvh needs spatial_bins >= 2, min_spatial_bins >= 2 and slabs_per_ref > 1, "
+                         f"got {options}")
+    return build_top_down("sbvh", vertices, faces, options, progress,
+                          lambda root: SpatialSplits(vertices, faces, root, options))

@@ -11,12 +11,13 @@ Stich et al. 2009):
 compared with the leaf cost C_tri * N * A (costs of the paper's GPU
 platform: node 1, triangle 1).
 
-The three sorted orders are made once, at the root. A split keeps them: the
-references of each child stay in the order they had in the parent, so the
-only Python loops run over levels and axes, never over nodes or triangles.
-The segmented prefix min/max runs as one ``ufunc.accumulate`` over the whole
-level: box coordinates become order-preserving integers, offset by the node
-number times 2^32 so that no running extreme crosses into the next node.
+The three sorted orders are made once, at the root (three argsorts). A
+split keeps them: the references of each child stay in the order they had
+in the parent (a stable partition, computed with cumulative sums), so no
+sorting happens below the root and the Python loops run over levels, axes
+and node-size classes, never over nodes or triangles. Nodes of similar size
+are padded into one 2-D block per class, so that the segmented prefix and
+suffix min/max become plain running minima along one array axis.
 
 ``build_levels`` is the level loop; ``build_sbvh`` plugs its spatial splits
 into it, which may duplicate references and re-sort the children it makes.
@@ -33,6 +34,7 @@ from .bvh import BVH, sah_cost
 
 _SHIFT = 32
 _FALLBACK_COST = 1e300
+_ROW_LOOP_MIN_NODES = 32
 
 
 def sortable(x: np.ndarray) -> np.ndarray:
@@ -58,9 +60,6 @@ def size_classes(cnt: np.ndarray) -> np.ndarray:
     p = np.left_shift(1, np.ceil(np.log2(np.maximum(cnt, 1))).astype(np.int64))
     three = 3 * (p // 4)
     return np.where((three >= cnt) & (p >= 4), three, p)
-
-
-_ROW_LOOP_MIN_NODES = 32
 
 
 def _neg_areas(b: np.ndarray, dtype) -> np.ndarray:
@@ -158,20 +157,20 @@ def object_splits(box, order, off, cnt, limit: int, dtype):
     return cost[axis, nodes], axis, pos[axis, nodes], lb, rb
 
 
-def _side_ranks(side: np.ndarray, group_start: np.ndarray) -> np.ndarray:
-    """Rank of each element among the earlier ones of its group with the same side (0/1).
+def _partition_slots(side: np.ndarray, seq_start: np.ndarray, base: np.ndarray, n_left: np.ndarray) -> np.ndarray:
+    """New slots of a sequence split stably, group by group, into a left and a right part.
 
-    Groups are contiguous runs; ``group_start`` gives each element's run start.
+    ``side`` is 0/1 per element; groups are contiguous runs, ``seq_start``
+    the index where each element's run starts, ``base`` the run's first new
+    slot and ``n_left`` its left count (all per element). Left elements keep
+    their order from ``base`` on, right ones from ``base + n_left`` on.
     """
     s = side.astype(np.int64)
-    before = np.cumsum(s) - s
-    right = before - before[group_start]
-    return np.where(side == 1, right, np.arange(side.shape[0]) - group_start - right)
-
-
-def _run_starts(sizes: np.ndarray) -> np.ndarray:
-    """Per element of consecutive runs of ``sizes``, the index where its run starts."""
-    return np.repeat(np.cumsum(sizes) - sizes, sizes)
+    before = np.cumsum(s)
+    before -= s
+    right = before - before[seq_start]
+    left = np.arange(s.shape[0]) - seq_start - right
+    return base + left + s * (n_left + right - left)
 
 
 def _object_sides(order, seg, off, split, axis, n_left, r: int) -> np.ndarray:
@@ -216,7 +215,7 @@ def build_levels(ids, box, n_triangles: int, options: dict, progress=None, spati
             limit = min(leaf_max * 2 ** min(remaining - 1, 62), 2 ** 62)
             best, axis, n_left, lbox, rbox = object_splits(box, order, off, cnt, limit, area_dtype)
             if spatial is not None:
-                s_cost, plan = spatial.find(level, ids, box, seg, off, cnt, node_box, lbox, rbox, limit,
+                s_cost, plan = spatial.find(level, ids, box, seg, off, cnt, node_box, lbox, rbox, best, limit,
                                             active=cnt > 1)
                 use_spatial = s_cost < best
                 best = np.minimum(best, s_cost)
@@ -261,52 +260,66 @@ def build_levels(ids, box, n_triangles: int, options: dict, progress=None, spati
 def _next_level(ids, box, order, seg, side, pieces, inner, use_spatial, k):
     """The references of the children, grouped by child, and their sorted orders.
 
+    ``side`` per reference: 0 left, 1 right, 2 gone (leaf), 3 both (with
+    ``pieces``, the two clipped boxes per straddler in reference order).
     Children of object splits keep the parent's orders (a stable partition);
     those of spatial splits, whose boxes changed, are sorted anew.
     """
-    r = ids.shape[0]
-    mult = np.where(side == 2, 0, np.where(side == 3, 2, 1))
-    src = np.repeat(np.arange(r), mult)
-    first_entry = np.cumsum(mult) - mult
-    e_side = side[src].astype(np.int8)
-    e_box = box[:, src]
+    r, n = ids.shape[0], inner.shape[0]
+    keep = side != 2
     straddle = np.flatnonzero(side == 3)
     if straddle.shape[0]:
+        mult = keep.astype(np.int64)
+        mult[straddle] = 2
+        src = np.repeat(np.arange(r), mult)
+        first_entry = np.cumsum(mult) - mult
+        e_side = side[src]
         e_side[first_entry[straddle]] = 0
         e_side[first_entry[straddle] + 1] = 1
-        e_box[:, first_entry[straddle]] = pieces[0]
-        e_box[:, first_entry[straddle] + 1] = pieces[1]
-    rank = np.cumsum(inner) - inner
+    else:
+        src = np.flatnonzero(keep)
+        first_entry = np.cumsum(keep) - 1
+        e_side = side[src]
     e_parent = seg[src]
-    e_child = 2 * rank[e_parent] + e_side
-    new_cnt = np.bincount(e_child, minlength=2 * k).astype(np.int64)
-    new_off = np.cumsum(new_cnt) - new_cnt
-    parent_entries = np.bincount(e_parent, minlength=inner.shape[0])
-    pos = new_off[e_child] + _side_ranks(e_side, _run_starts(parent_entries[inner]))
+    entries = np.bincount(e_parent, minlength=n)[inner]
+    n_left = entries - np.bincount(e_parent[e_side == 1], minlength=n)[inner]
+    start = np.cumsum(entries) - entries
+    e_start = np.repeat(start, entries)
+    e_left = np.repeat(n_left, entries)
+    pos = _partition_slots(e_side, e_start, e_start, e_left)
+    new_cnt = np.stack([n_left, entries - n_left], axis=1).ravel()
 
-    e = src.shape[0]
-    new_ids = np.empty(e, ids.dtype)
-    new_ids[pos] = ids[src]
-    new_box = np.empty((6, e), np.float32)
-    new_box[:, pos] = e_box
-    new_order = np.empty((3, e), np.int64)
+    gather = np.empty(src.shape[0], np.int64)
+    gather[pos] = src
+    new_ids = ids[gather]
+    new_box = box[:, gather]
+    if straddle.shape[0]:
+        new_box[:, pos[first_entry[straddle]]] = pieces[0]
+        new_box[:, pos[first_entry[straddle] + 1]] = pieces[1]
 
-    kept = inner & ~use_spatial
-    kept_refs = kept[seg]
-    kept_cnt = np.bincount(seg[kept_refs], minlength=inner.shape[0])[kept]
-    group_start = _run_starts(kept_cnt)
-    spatial_child = np.repeat(use_spatial[inner], 2)
-    new_seg = np.repeat(np.arange(2 * k), new_cnt)
-    spatial_slots = np.flatnonzero(spatial_child[new_seg])
-    spatial_entries = pos[spatial_child[e_child]] if spatial_slots.shape[0] else None
+    new_order = np.empty((3, src.shape[0]), np.int64)
+    spatial_nodes = use_spatial[inner]
+    if not spatial_nodes.any():
+        for a in range(3):
+            q = order[a][keep[order[a]]]
+            new_order[a][_partition_slots(side[q], e_start, e_start, e_left)] = pos[first_entry[q]]
+        return new_ids, new_box, new_order, new_cnt
+
+    kept = ~spatial_nodes
+    kept_entries = entries[kept]
+    k_start = np.repeat(np.cumsum(kept_entries) - kept_entries, kept_entries)
+    k_base = np.repeat(start[kept], kept_entries)
+    k_left = np.repeat(n_left[kept], kept_entries)
+    kept_refs = (inner & ~use_spatial)[seg]
     for a in range(3):
         q = order[a][kept_refs[order[a]]]
-        ent = first_entry[q]
-        s = e_side[ent]
-        new_order[a][new_off[e_child[ent]] + _side_ranks(s, group_start)] = pos[ent]
-        if spatial_entries is not None:
-            key = (new_seg[spatial_entries] << _SHIFT) + centroid_keys(new_box[:, spatial_entries], a)
-            new_order[a][spatial_slots] = spatial_entries[np.argsort(key, kind="stable")]
+        new_order[a][_partition_slots(side[q], k_start, k_base, k_left)] = pos[first_entry[q]]
+    spatial_child = np.repeat(spatial_nodes, 2)
+    new_seg = np.repeat(np.arange(2 * k), new_cnt)
+    slots = np.flatnonzero(spatial_child[new_seg])
+    for a in range(3):
+        key = (new_seg[slots] << _SHIFT) + centroid_keys(new_box[:, slots], a)
+        new_order[a][slots] = slots[np.argsort(key, kind="stable")]
     return new_ids, new_box, new_order, new_cnt
 
 
@@ -330,13 +343,33 @@ def _assemble(levels, prims, n_triangles: int, refit: bool) -> BVH:
                prim_index=np.concatenate(prims).astype(np.uint32), n_triangles=n_triangles)
 
 
-def check_options(name: str, options: dict) -> None:
-    if options["max_leaf_size"] < 1 or options["max_depth"] < 0:
-        raise ValueError(f"{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
+def build_top_down(name: str, vertices, faces, options: dict, progress=None, make_spatial=None) -> BVH:
+    """The common part of ``build_sweep`` and ``build_sbvh``: checks, the empty case, bookkeeping.
 
-
-def finish(bvh: BVH, name: str, options: dict, depth: int, n_triangles: int, n_refs: int, t0: float) -> BVH:
-    """Fill in the bookkeeping every builder reports."""
+    ``make_spatial(root_box)``, when given, makes the spatial split search
+    for ``build_levels``.
+    """
+    t0 = perf_counter()
+    leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
+    if leaf_max < 1 or max_depth < 0:
+        raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
+    n_triangles = int(np.shape(faces)[0])
+    ids, tri = triangle_bounds(vertices, faces)
+    n_refs = ids.shape[0]
+    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
+        raise ValueError(
+            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
+            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
+    if n_refs == 0:
+        bvh, depth = _empty_bvh(n_triangles), 0
+        if progress is not None:
+            progress(0, 0)
+    else:
+        box = np.ascontiguousarray(tri[:6])
+        spatial = None
+        if make_spatial is not None:
+            spatial = make_spatial(np.concatenate([box[:3].min(axis=1), box[3:].max(axis=1)]))
+        bvh, depth = build_levels(ids, box, n_triangles, options, progress, spatial)
     bvh.builder = name
     bvh.options = options
     bvh.excluded = n_triangles - n_refs
@@ -357,22 +390,6 @@ def build_sweep(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = 64,
     vertices are left out. ``progress(done, total)`` is called once per
     level with the references placed in leaves so far.
     """
-    t0 = perf_counter()
     options = dict(max_leaf_size=int(max_leaf_size), max_depth=int(max_depth),
                    node_cost=float(node_cost), triangle_cost=float(triangle_cost))
-    check_options("build_sweep", options)
-    n_triangles = int(np.shape(faces)[0])
-    ids, tri = triangle_bounds(vertices, faces)
-    n_refs = ids.shape[0]
-    leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
-    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
-        raise ValueError(
-            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
-            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
-    if n_refs == 0:
-        bvh, depth = _empty_bvh(n_triangles), 0
-        if progress is not None:
-            progress(0, 0)
-    else:
-        bvh, depth = build_levels(ids, np.ascontiguousarray(tri[:6]), n_triangles, options, progress)
-    return finish(bvh, "sweep", options, depth, n_triangles, n_refs, t0)
+    return build_top_down("sweep", vertices, faces, options, progress)

@@ -56,6 +56,8 @@ class BVH:
             "avg_leaf_size": float(self.count[leaves].mean()) if leaves.any() else 0.0,
             "max_leaf_size": int(self.count.max()) if self.n_nodes else 0,
             "references": int(self.prim_index.shape[0]),
+            "duplication": (float(self.prim_index.shape[0] / (self.n_triangles - self.excluded))
+                            if self.n_triangles > self.excluded else 1.0),
             "sah_cost": float(self.sah_cost),
             "depth": int(self.depth),
             "build_seconds": float(self.build_seconds),

@@ -1,0 +1,132 @@
+"""BVH quality and build speed per builder and scene, as one JSON document.
+
+    python -m plugin.builders_report --out results/llvm/builders.json sibenik crytek_sponza lego
+
+Every (scene, builder) is built afresh (the disk cache is bypassed, so the
+times are build times) and reported with ``BVH.stats()``: SAH cost under the
+paper's cost model (node 1, triangle 1), node, leaf and reference counts,
+average leaf size, duplication, depth, build seconds. The document records
+the CPU, the load average around the run and the date, since build times
+depend on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+from time import perf_counter
+
+import numpy as np
+
+BUILDERS = ("sah", "sweep", "sbvh")
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (or platform.processor())."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_average():
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def scene_mesh(name: str):
+    """(SceneRef, vertices, faces) of a scene name or path, as travlab's benchmark loads it."""
+    import plugin
+    from plugin.scene_triangles import scene_triangles
+    from scenes.search import resolve
+
+    plugin.use_variant("llvm_ad_rgb")
+    ref = resolve(name)
+    soup = scene_triangles(str(ref.xml_path))
+    return ref, soup.vertices, soup.faces
+
+
+def measure(vertices, faces, builder: str) -> dict:
+    """One uncached build's statistics."""
+    import drjit_kernels as dk
+
+    bvh = dk.build(vertices, faces, builder=builder, cache=False)
+    stats = bvh.stats()
+    stats["options"] = bvh.options
+    return stats
+
+
+def report(scenes, builders=BUILDERS, echo=print) -> dict:
+    rows = []
+    started = datetime.datetime.now(datetime.timezone.utc)
+    load_before = load_average()
+    for name in scenes:
+        t0 = perf_counter()
+        ref, v, f = scene_mesh(name)
+        load_seconds = perf_counter() - t0
+        for builder in builders:
+            stats = measure(v, f, builder)
+            rows.append({"scene": ref.name, "builder": builder, "triangles": int(f.shape[0]), **stats})
+            echo(f"{ref.name:16s} {builder:6s} SAH {stats['sah_cost']:9.3f}  nodes {stats['nodes']:9d}  "
+                 f"leaves {stats['leaves']:8d}  avg leaf {stats['avg_leaf_size']:5.2f}  "
+                 f"dup {stats['duplication']:5.3f}  depth {stats['depth']:3d}  "
+                 f"{stats['build_seconds']:8.2f} s  (scene load {load_seconds:.1f} s)")
+    by_scene = {}
+    for row in rows:
+        by_scene.setdefault(row["scene"], {})[row["builder"]] = row["sah_cost"]
+    relative = {scene: {b: c / costs["sah"] for b, c in costs.items()}
+                for scene, costs in by_scene.items() if costs.get("sah")}
+    return {
+        "about": "BVH quality and build time per builder and scene: SAH cost under the paper's GPU cost "
+                 "model (node 1, triangle 1, areas relative to the root), node/leaf/reference counts, "
+                 "duplication = references / triangles, depth, build seconds (numpy, one process, "
+                 "uncached; other work on the machine makes times noisy: see load_average)",
+        "date": started.isoformat(timespec="seconds"),
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "load_average": {"before": load_before, "after": load_average()},
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "builders": list(builders),
+        "sah_cost_relative_to_sah": relative,
+        "runs": rows,
+    }
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m plugin.builders_report", description=__doc__.split("\n\n")[0])
+    p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene name (from $TRAVLAB_SCENES) or path")
+    p.add_argument("--out", required=True, help="JSON file to write (atomically)")
+    p.add_argument("--builders", default=",".join(BUILDERS), help="comma-separated builders")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    from drjit_kernels.build import BUILDERS as AVAILABLE
+
+    from .atomic_file import write_json
+
+    builders = tuple(b.strip() for b in args.builders.split(",") if b.strip())
+    unknown = [b for b in builders if b not in AVAILABLE]
+    if unknown or not builders:
+        print(f"unknown builder(s) {', '.join(unknown) or '(none given)'}; valid: {', '.join(AVAILABLE)}",
+              file=sys.stderr)
+        return 2
+    doc = report(args.scenes, builders)
+    write_json(args.out, doc)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

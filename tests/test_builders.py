@@ -1,0 +1,261 @@
+"""Every BVH builder (sah, sweep, sbvh): valid trees, brute-force hits, SAH ordering, SBVH on awkward
+triangles, determinism, options and cache, and agreement with Mitsuba on a benchmark scene."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import drjit_kernels as dk
+from drjit_kernels import build_cache
+from drjit_kernels.build import BUILDERS, resolve_options
+from drjit_kernels.bvh import sah_cost
+from oracle import unexplained_mismatches
+from test_build import check_tree, node_depths, random_mesh, random_soup
+from test_kernel import rays, soup
+
+BUILDER_NAMES = ("sah", "sweep", "sbvh")
+SAH_TOLERANCE = 1.02
+
+
+def check_sbvh_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
+    """Invariants of a tree whose leaves may hold clipped (duplicated) references.
+
+    Each finite triangle is referenced at least once, no excluded one; inner
+    boxes are the union of their children (so boxes nest); a leaf box lies
+    within the union of its triangles' boxes and meets each of them.
+    """
+    n = bvh.n_nodes
+    assert bvh.lo.dtype == bvh.hi.dtype == np.float32 and bvh.prim_index.dtype == np.uint32
+    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all() and (bvh.lo <= bvh.hi).all()
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces, np.int64)
+    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    assert bvh.n_triangles == len(f) and bvh.excluded == int((~finite).sum())
+    assert np.array_equal(np.unique(bvh.prim_index), np.flatnonzero(finite))
+
+    inner = bvh.left >= 0
+    leaves = np.flatnonzero(~inner)
+    assert (bvh.right[inner] == bvh.left[inner] + 1).all() and (bvh.count[inner] == 0).all()
+    assert (bvh.count[leaves] <= max_leaf_size).all()
+    if finite.any():
+        assert (bvh.count[leaves] >= 1).all()
+    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
+    assert np.array_equal(np.sort(children), np.arange(1, n))
+    order = np.argsort(bvh.first[leaves], kind="stable")
+    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
+    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
+    assert counts.sum() == len(bvh.prim_index)
+
+    l, r = bvh.left[inner], bvh.right[inner]
+    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
+    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    if len(bvh.prim_index):
+        corners = v[f[bvh.prim_index]]
+        tlo, thi = corners.min(axis=1), corners.max(axis=1)
+        owner = np.repeat(leaves[order], counts)
+        assert (tlo <= bvh.hi[owner]).all() and (thi >= bvh.lo[owner]).all(), "a leaf box misses a triangle"
+        ulo = np.full((n, 3), np.inf, np.float32)
+        uhi = np.full((n, 3), -np.inf, np.float32)
+        np.minimum.at(ulo, owner, tlo)
+        np.maximum.at(uhi, owner, thi)
+        assert (bvh.lo[leaves] >= ulo[leaves]).all() and (bvh.hi[leaves] <= uhi[leaves]).all()
+    assert bvh.depth == node_depths(bvh).max() <= max_depth
+    assert bvh.sah_cost == pytest.approx(sah_cost(bvh))
+
+
+def check_any(builder, bvh, vertices, faces, **kw):
+    if builder == "sbvh":
+        check_sbvh_tree(bvh, vertices, faces, **kw)
+    else:
+        check_tree(bvh, vertices, faces, **kw)
+
+
+def with_huge_triangles(v, f, k=4, span=3.0):
+    """The soup plus k triangles spanning the whole scene, diagonally."""
+    rng = np.random.default_rng(17)
+    big = rng.uniform(-span, span, (k, 3, 3)).astype(np.float32)
+    return np.concatenate([v, big.reshape(-1, 3)]), np.arange(len(v) + 3 * k, dtype=np.uint32).reshape(-1, 3)
+
+
+# --- tree invariants ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("builder", BUILDER_NAMES)
+@pytest.mark.parametrize("n", [1, 2, 3, 9, 300, 3000])
+def test_random_soup_is_valid(builder, n):
+    v, f = random_soup(n, seed=n)
+    bvh = dk.build(v, f, builder=builder, cache=False)
+    check_any(builder, bvh, v, f)
+    assert bvh.builder == builder and bvh.build_seconds > 0
+    assert bvh.options == resolve_options(builder, {})
+
+
+@pytest.mark.parametrize("builder", BUILDER_NAMES)
+@pytest.mark.parametrize("grid", [None, 2, 8])
+def test_shared_vertex_meshes_with_degenerates(builder, grid):
+    v, f = random_mesh(300, 3000, seed=3, grid=grid)   # grid: snapped vertices, many zero-area triangles
+    check_any(builder, dk.build(v, f, builder=builder, cache=False), v, f)
+
+
+@pytest.mark.parametrize("builder", ("sweep", "sbvh"))
+def test_awkward_inputs(builder):
+    cases = []
+    v = np.zeros((3, 3), np.float32)
+    cases.append((v, np.zeros((50, 3), np.uint32)))                       # 50 coincident points
+    t = np.linspace(0, 1, 3 * 200, dtype=np.float32)
+    cases.append((np.stack([t, t, t], axis=1), np.arange(600, dtype=np.uint32).reshape(-1, 3)))  # collinear
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    cases.append((tri, np.zeros((500, 3), np.uint32) + np.arange(3, dtype=np.uint32)))          # identical
+    cases.append((np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)))                     # empty
+    v, f = random_soup(200, seed=7)
+    v = v.copy()
+    v[5] = [np.nan, 0, 0]
+    v[30, 1] = np.inf
+    cases.append((v, f))                                                                          # non-finite
+    for scale in (1e-30, 1e30):
+        vs, fs = random_soup(300, seed=8)
+        cases.append(((vs * np.float32(scale)).astype(np.float32), fs))                          # extreme scales
+    for v, f in cases:
+        check_any(builder, dk.build(v, f, builder=builder, cache=False), v, f)
+
+
+@pytest.mark.parametrize("builder", ("sweep", "sbvh"))
+@pytest.mark.parametrize("max_depth", [3, 4, 6])
+def test_depth_limit(builder, max_depth):
+    v, f = random_soup(8 * 2 ** max_depth, seed=max_depth)
+    bvh = dk.build(v, f, builder=builder, max_depth=max_depth, cache=False)
+    check_any(builder, bvh, v, f, max_depth=max_depth)
+    with pytest.raises(ValueError, match="max_depth"):
+        dk.build(*random_soup(8 * 2 ** max_depth + 1, seed=1), builder=builder, max_depth=max_depth, cache=False)
+
+
+@pytest.mark.parametrize("max_leaf_size", [1, 3])
+def test_leaf_size_limit_sbvh(max_leaf_size):
+    v, f = with_huge_triangles(*random_soup(400, seed=4, size=0.3))
+    bvh = dk.build(v, f, builder="sbvh", max_leaf_size=max_leaf_size, cache=False)
+    check_sbvh_tree(bvh, v, f, max_leaf_size=max_leaf_size)
+
+
+# --- hits identical to brute force ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("builder", BUILDER_NAMES)
+@pytest.mark.parametrize("scene", ["soup", "degenerate", "huge"])
+def test_hits_match_brute_force(builder, scene):
+    if scene == "soup":
+        v, f = soup(21)
+    elif scene == "degenerate":
+        v, f = soup(22, m=500, degenerate=40, coplanar=60)
+    else:
+        v, f = with_huge_triangles(*soup(23, m=600, spread=0.05), k=6, span=1.5)
+    o, d = rays(21, 3000, v)
+    bvh = dk.build(v, f, builder=builder, cache=False)
+    h = dk.trace(dk.pack(bvh), dk.Rays.from_numpy(o, d)).numpy()
+    bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])
+    assert len(bad) == 0, f"{builder}: {len(bad)} rays differ from brute force, e.g. {bad[:5]}"
+    assert h["hit"].sum() > 300
+    if builder == "sbvh" and scene == "huge":
+        assert bvh.stats()["duplication"] > 1.0
+
+
+def test_huge_triangles_are_split_and_duplicated():
+    v, f = random_soup(2000, seed=9, size=0.02)
+    v, f = with_huge_triangles(2 * v - 1, f, k=4, span=1.0)   # four triangles across 2000 small ones
+    bvh = dk.build(v, f, builder="sbvh", cache=False)
+    check_sbvh_tree(bvh, v, f)
+    big = np.arange(len(f) - 4, len(f))
+    refs = np.bincount(bvh.prim_index.astype(np.int64), minlength=len(f))
+    assert (refs[big] > 1).all(), refs[big]
+    sweep = dk.build(v, f, builder="sweep", cache=False)
+    assert bvh.sah_cost < 0.97 * sweep.sah_cost
+    assert bvh.stats()["duplication"] == pytest.approx(len(bvh.prim_index) / len(f))
+
+
+# --- SAH quality ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sah_ordering_on_random_scenes(seed):
+    v, f = random_soup(4000, seed=seed, size=0.08)
+    cost = {b: dk.build(v, f, builder=b, cache=False).sah_cost for b in BUILDER_NAMES}
+    assert cost["sweep"] <= cost["sah"] * SAH_TOLERANCE, cost
+    assert cost["sbvh"] <= cost["sweep"] * SAH_TOLERANCE, cost
+
+
+def scene_soup(ref):
+    import plugin
+    plugin.use_variant("llvm_ad_rgb")
+    from plugin.scene_triangles import scene_triangles
+    return scene_triangles(str(ref.xml_path))
+
+
+def test_sah_ordering_on_sibenik(shared_scene):
+    s = scene_soup(shared_scene("sibenik"))
+    bvhs = {b: dk.build(s.vertices, s.faces, builder=b) for b in BUILDER_NAMES}
+    cost = {b: bvh.sah_cost for b, bvh in bvhs.items()}
+    assert cost["sweep"] <= cost["sah"] * SAH_TOLERANCE, cost
+    assert cost["sbvh"] <= cost["sweep"] * SAH_TOLERANCE, cost
+    assert cost["sbvh"] < 0.9 * cost["sah"], cost
+    stats = bvhs["sbvh"].stats()
+    assert 1.0 < stats["duplication"] < 2.0 and stats["depth"] <= 64 and stats["max_leaf_size"] <= 8
+
+
+# --- determinism, options, cache ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("builder", ("sweep", "sbvh"))
+def test_deterministic(builder):
+    v, f = with_huge_triangles(*random_soup(1500, seed=12, size=0.1))
+    a = dk.build(v, f, builder=builder, cache=False)
+    b = dk.build(v, f, builder=builder, cache=False)
+    for name in ("lo", "hi", "left", "right", "first", "count", "prim_index"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_options_are_complete_and_cached(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAVLAB_CACHE", str(tmp_path))
+    assert set(BUILDERS) >= set(BUILDER_NAMES)
+    v, f = random_soup(300, seed=13)
+    for builder in ("sweep", "sbvh"):
+        first = dk.build(v, f, builder=builder)
+        assert not first.cached
+        assert first.options == resolve_options(builder, {}) and first.builder == builder
+        again = dk.build(v, f, builder=builder)
+        assert again.cached and np.array_equal(again.prim_index, first.prim_index)
+        assert again.options == first.options and again.sah_cost == first.sah_cost
+    sbvh = resolve_options("sbvh", {})
+    assert sbvh["alpha"] == 1e-5 and sbvh["spatial_bins"] == 128 and sbvh["max_depth"] == 64
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    with pytest.raises(TypeError, match="unknown option"):
+        dk.build(v, f, builder="sweep", bins=16)
+    with pytest.raises(ValueError, match="unknown builder"):
+        dk.build(v, f, builder="nope")
+    assert build_cache.cache_key(v, f, "sbvh", sbvh) != build_cache.cache_key(v, f, "sweep", sbvh)
+
+
+def test_progress_reaches_the_total():
+    v, f = with_huge_triangles(*random_soup(500, seed=14))
+    for builder in ("sweep", "sbvh"):
+        calls = []
+        bvh = dk.build(v, f, builder=builder, cache=False, progress=lambda d, t: calls.append((d, t)))
+        assert calls and calls[-1][0] == calls[-1][1] == len(bvh.prim_index)
+        assert all(d <= t for d, t in calls) and [d for d, _ in calls] == sorted(d for d, _ in calls)
+
+
+# --- against Mitsuba -----------------------------------------------------------------------------
+
+
+def test_sbvh_agrees_with_mitsuba_on_sibenik(shared_scene):
+    pytest.importorskip("mitsuba")
+    import plugin
+    plugin.use_variant("llvm_ad_rgb")
+    from plugin.bench import BenchOptions, bench_scene
+    rows = bench_scene(shared_scene("sibenik"),
+                       BenchOptions(resolution=(128, 96), spp2=2, warmup=0, repeats=1, builder="sbvh"))
+    assert rows
+    for row in rows:
+        assert row["hit_agreement"] >= 0.9999, row
+        if row["triangle_agreement"] is not None:
+            assert row["triangle_agreement"] >= 0.9999, row
+        assert row["bvh"]["builder"] == "sbvh" and row["bvh"]["duplication"] > 1.0
