@@ -193,14 +193,17 @@ class ResultFile:
 
 
 def result_files(pattern: str = "*/*.json") -> list[ResultFile]:
-    """The benchmark result documents (those with runs[]) under RESULTS, sorted by path."""
+    """The benchmark result documents (runs[] of travlab bench rows: a ray_type and a config
+    each) under RESULTS, sorted by path; other JSON there (builder reports, tuning) is skipped."""
     out = []
     for p in sorted(glob.glob(str(RESULTS / pattern))):
         try:
             doc = json.loads(Path(p).read_text())
         except (OSError, ValueError):
             continue
-        if isinstance(doc, dict) and isinstance(doc.get("runs"), list):
+        runs = doc.get("runs") if isinstance(doc, dict) else None
+        if isinstance(runs, list) and runs and all(
+                isinstance(r, dict) and "ray_type" in r and "config" in r for r in runs):
             out.append(ResultFile(Path(p), doc))
     return out
 
