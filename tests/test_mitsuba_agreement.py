@@ -42,3 +42,24 @@ def test_schema_fields(shared_scene):
     for row in rows_of("sibenik", shared_scene):
         assert required <= set(row)
         assert row["triangles"] == 76529
+
+
+def test_every_flag_value_agrees_with_mitsuba_and_baseline(shared_scene):
+    """Each single-flag change of the baseline and of kepler, plus persistent/texture
+    combinations: the same hits as Mitsuba and as the baseline, on sibenik."""
+    from drjit_kernels.config import ablation_specs
+    specs = list(dict.fromkeys(ablation_specs("baseline") + ablation_specs("kepler") + [
+        "kepler:persistent=true:node_fetch=texture:triangle_fetch=texture",
+        "baseline:loop=if_if:persistent=true:triangle_test=watertight:int_minmax=true"]))
+    opts = BenchOptions(resolution=(96, 72), spp2=2, warmup=0, repeats=1, configs=tuple(specs),
+                        stats=False)
+    rows = bench_scene(shared_scene("sibenik"), opts)
+    assert {r["config"] for r in rows} == set(specs)
+    for row in rows:
+        assert "error" not in row, row
+        assert row["hit_agreement"] >= 0.9999, (row["config"], row["ray_type"])
+        if row["ray_type"] != "ao":
+            assert row["triangle_agreement"] >= 0.9999, (row["config"], row["ray_type"])
+    base = {r["ray_type"]: r["hits"] for r in rows if r["config"] == "baseline"}
+    for row in rows:   # hit counts equal the baseline's up to edge cases (1e-4 of the rays)
+        assert abs(row["hits"] - base[row["ray_type"]]) <= max(1, 1e-4 * row["rays"]), row["config"]
