@@ -46,6 +46,7 @@ import mitsuba as mi
 import numpy as np
 
 import drjit_kernels as dk
+from drjit_kernels.build import BUILDERS
 from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
 from drjit_kernels.morton import morton_pixel_order
 from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
@@ -89,6 +90,7 @@ PROPERTIES = {
     "stats": ("bool", False, (False, True)),
     "sort": ("bool", False, (False, True)),
     "skip_unsupported": ("bool", False, (False, True)),
+    "builder": ("string", "sah", tuple(BUILDERS)),
     **{name: (_flag_kind(name), None, CHOICES.get(name, f"see TraversalConfig.{name}"))
        for name in FIELDS},
 }
@@ -202,9 +204,9 @@ def _fingerprint(scene) -> tuple:
             tuple(bbox.min), tuple(bbox.max))
 
 
-def scene_data(scene, skip_unsupported: bool = False, progress=None) -> SceneData:
+def scene_data(scene, skip_unsupported: bool = False, progress=None, builder: str = "sah") -> SceneData:
     """Triangles and BVH of ``scene``, cached per scene object (and by dk.build on disk)."""
-    key = (_fingerprint(scene), skip_unsupported)
+    key = (_fingerprint(scene), skip_unsupported, builder)
     if key in _SCENES:
         _SCENES.move_to_end(key)
         return _SCENES[key]
@@ -217,7 +219,7 @@ def scene_data(scene, skip_unsupported: bool = False, progress=None) -> SceneDat
     data = SceneData(soup=soup, normals=n, box=box)
     if soup.n_triangles:
         cb = (lambda done, total: progress("building BVH", done, total)) if progress else None
-        data.bvh = dk.build(soup.vertices, soup.faces, builder="sah", progress=cb)
+        data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb)
     _SCENES[key] = data
     while len(_SCENES) > MAX_CACHED_SCENES:
         _SCENES.popitem(last=False)
@@ -346,6 +348,7 @@ def _make_class():
             self.stats = opts["stats"]
             self.sort = opts["sort"]
             self.skip_unsupported = opts["skip_unsupported"]
+            self.builder = opts["builder"]
             #: the properties as given (typed), e.g. to derive a variant of this integrator.
             self.properties = dict(opts["given"])
             #: callable(stage, done, total) told about long work (the CLI sets one).
@@ -403,7 +406,7 @@ def _make_class():
                 sensor = scene.sensors()[sensor]
             _sync_backend()
             progress = self.progress or _NoProgress()
-            data = scene_data(scene, self.skip_unsupported, progress)
+            data = scene_data(scene, self.skip_unsupported, progress, self.builder)
             inter = _Mitsuba(data) if self.reference else _Kernels(data, self.config, self.stats)
             film = sensor.film()
             w, h = (int(x) for x in film.crop_size())

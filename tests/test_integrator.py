@@ -87,12 +87,13 @@ def _xml_property(name, value):
 def test_every_property_parses_from_xml():
     flags = plugin.dk.resolve_config("kepler", triangle_test="watertight", stack_size=48).flags()
     own = {"rays": "diffuse", "config": "fermi", "ao_radius": 2, "samples": 3, "reference": False,
-           "stats": True, "sort": True, "skip_unsupported": True}
+           "stats": True, "sort": True, "skip_unsupported": True, "builder": "sweep"}
     assert set(own) | set(flags) == set(integrator.PROPERTIES)
     integ = small_scene("".join(_xml_property(k, v) for k, v in {**own, **flags}.items())).integrator()
     assert integ.config == plugin.dk.TraversalConfig(**flags)
     assert (integ.rays, integ.ao_radius, integ.samples) == ("diffuse", 2.0, 3)
     assert (integ.reference, integ.stats, integ.sort, integ.skip_unsupported) == (False, True, True, True)
+    assert integ.builder == "sweep"
     assert integ.aov_names() == list(integrator.AOVS + integrator.STATS_AOVS)
     assert "TraversalIntegrator" in str(integ)
 
@@ -293,3 +294,12 @@ def test_exr_round_trip_and_difference(tmp_path):
     with pytest.raises(ValueError, match="shape"):
         image_io.image_difference(grey, grey[:2])
     assert image_io.srgb8(np.array([0.0, 0.0031308, 0.5, 1.0, 2.0])).tolist() == [0, 10, 188, 255, 255]
+
+
+def test_builder_property():
+    import mitsuba as mi
+    import pytest
+    ok = mi.load_dict({"type": "traversal", "rays": "primary", "builder": "sbvh"})
+    assert ok.builder == "sbvh"
+    with pytest.raises(Exception, match="builder"):
+        mi.load_dict({"type": "traversal", "builder": "octree"})
