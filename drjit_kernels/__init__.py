@@ -12,10 +12,11 @@ from .build import build as _build
 from .bvh import BVH, sah_cost
 from .config import FIELDS, PRESETS, TraversalConfig, resolve_config
 from .layout_bvh2 import Bvh2, pack_bvh2
+from .layout_cwbvh8 import Cwbvh8, pack_cwbvh8
 from .rays import NO_HIT, Hits, Rays
 from .trace import trace
 
-LAYOUTS = {"bvh2": pack_bvh2}
+LAYOUTS = {"bvh2": pack_bvh2, "cwbvh8": pack_cwbvh8}
 
 
 def pack(bvh: BVH, layout: str = "bvh2", stack_size: int = 64, vertices=None, faces=None):

@@ -17,7 +17,7 @@ CHOICES = {
     "node_fetch": ("gather", "texture"),
     "triangle_fetch": ("gather", "texture"),
     "triangle_test": ("woop", "moller_trumbore", "watertight"),
-    "layout": ("bvh2",),
+    "layout": ("bvh2", "cwbvh8"),
 }
 
 
@@ -39,7 +39,9 @@ class TraversalConfig:
     triangle_fetch  gather | texture: the same for triangle data.
     triangle_test   woop | moller_trumbore | watertight.
     stack_size      per-lane traversal stack entries (>= 2); the tree's depth must fit.
-    layout          bvh2: the paper's 64-byte two-child node.
+    layout          bvh2: the paper's 64-byte two-child node; cwbvh8: the 80-byte compressed
+                    8-wide node of Ylitie et al. 2017 (no postpone: its kernel keeps leaves as
+                    triangle groups instead).
     """
     loop: str = "while_while"
     postpone: int = 0
@@ -78,6 +80,10 @@ class TraversalConfig:
             raise ValueError(f"TraversalConfig.postpone={self.postpone} needs loop='while_while' "
                              f"(speculative traversal parks leaves between the node and leaf "
                              f"loops); with loop={self.loop!r} use postpone=0")
+        if self.postpone and self.layout == "cwbvh8":
+            raise ValueError(f"TraversalConfig.postpone={self.postpone} does not apply to "
+                             "layout='cwbvh8': its kernel holds the hit leaves of a node as a "
+                             "triangle group, there is no leaf to park; use postpone=0")
         if not (isinstance(self.stack_size, int) and not isinstance(self.stack_size, bool)
                 and 2 <= self.stack_size <= 1024):
             raise ValueError(f"TraversalConfig.stack_size={self.stack_size!r} is invalid; "

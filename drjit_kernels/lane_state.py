@@ -31,12 +31,13 @@ def start_traversal(valid, stack, lanes: int):
 
 
 def finish_and_fetch(rays, counter, rayIdx, hitT, hitAddr, counters, outputs, stack,
-                     triangle_test: str, stats: bool):
+                     triangle_test: str, stats: bool, start=None):
     """Write the lane's finished ray (if it had one; its counters too with ``stats``) and
     take the next from ``counter``.
 
-    Returns (rayIdx, alive, ray constants (8), hitT, hitAddr, nodeAddr, stackPtr,
-    counters, reset to zero with ``stats``)."""
+    Returns (rayIdx, alive, ray constants (8), hitT, hitAddr, traversal start state,
+    counters, reset to zero with ``stats``). The start state is ``start(valid, lanes)``,
+    by default bvh2's (nodeAddr, stackPtr) from start_traversal."""
     t = backend()
     n, lanes = dr.width(rays[3]), dr.width(rayIdx)
     outT, outAddr, outStats = outputs
@@ -50,9 +51,9 @@ def finish_and_fetch(rays, counter, rayIdx, hitT, hitAddr, counters, outputs, st
     rayIdx = dr.scatter_inc(counter, dr.zeros(t.UInt32, lanes))
     alive = rayIdx < n
     ray = load_ray(rays, rayIdx, alive, triangle_test)
-    nodeAddr, stackPtr = start_traversal(ray[4], stack, lanes)
-    return (rayIdx, alive) + ray + (t.Float(ray[3]), dr.full(t.Int32, -1, lanes), nodeAddr,
-                                    stackPtr, counters)
+    begin = start(ray[4], lanes) if start else start_traversal(ray[4], stack, lanes)
+    return ((rayIdx, alive) + ray + (t.Float(ray[3]), dr.full(t.Int32, -1, lanes)) + tuple(begin)
+            + (counters,))
 
 
 def results(persistent: bool, stats: bool, hitT, hitAddr, counters, outputs):

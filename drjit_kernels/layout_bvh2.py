@@ -42,6 +42,7 @@ class Bvh2:
     backend: str
     bvh: BVH
     layout: str = "bvh2"
+    index_stride: int = 1  # float4 slots per tri_index entry
     _textures: dict = None
 
     def sources(self, cfg):

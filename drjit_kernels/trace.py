@@ -7,8 +7,10 @@ import drjit as dr
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
 from .layout_bvh2 import Bvh2
+from .layout_cwbvh8 import Cwbvh8
 from .persistent import persistent_lanes
 from .rays import Hits, Rays
+from .traverse_cwbvh8 import trace_cwbvh8
 from .traverse_if_if import trace_if_if
 from .traverse_while_while import trace_while_while
 
@@ -30,14 +32,17 @@ def canonical_rays(rays: Rays):
     return o, d, tmin, tmax, valid
 
 
-def check_accel(accel: Bvh2, cfg: TraversalConfig):
-    if not isinstance(accel, Bvh2):
+def check_accel(accel, cfg: TraversalConfig):
+    if not isinstance(accel, (Bvh2, Cwbvh8)):
         raise TypeError(f"trace() needs a packed BVH from drjit_kernels.pack(), got {type(accel).__name__}")
+    if accel.layout != cfg.layout:
+        raise ValueError(f"the BVH is packed in layout {accel.layout!r}, but the config asks for "
+                         f"layout={cfg.layout!r}; pack it with layout={cfg.layout!r} or change the config")
     t = backend()
     if accel.backend != t.name:
         raise ValueError(f"the BVH was packed for the {accel.backend} backend, but {t.name} is active")
     if accel.depth > cfg.stack_size - 1:
-        raise ValueError(f"the BVH has depth {accel.depth}, too deep for stack_size={cfg.stack_size} "
+        raise ValueError(f"the {accel.layout} BVH has depth {accel.depth}, too deep for stack_size={cfg.stack_size} "
                          f"(needs stack_size >= {accel.depth + 1})")
 
 
@@ -48,11 +53,14 @@ def prepare_rays(rays: Rays):
     return prepared
 
 
-def launch(accel: Bvh2, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
+def launch(accel, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
     """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
     lanes = persistent_lanes(dr.width(prepared[3])) if cfg.persistent else 0
     nodes, tris, verts = accel.sources(cfg)
-    if cfg.loop == "while_while":
+    if cfg.layout == "cwbvh8":
+        out = trace_cwbvh8(nodes, tris, verts, prepared, any_hit, cfg.int_minmax, cfg.stack_size,
+                           cfg.loop, cfg.triangle_test, stats, lanes)
+    elif cfg.loop == "while_while":
         out = trace_while_while(nodes, tris, verts, prepared, any_hit, cfg.int_minmax,
                                 cfg.stack_size, cfg.postpone, cfg.triangle_test, stats, lanes)
     else:
@@ -62,7 +70,7 @@ def launch(accel: Bvh2, prepared, cfg: TraversalConfig, any_hit: bool, stats: bo
     return out
 
 
-def trace(accel: Bvh2, rays: Rays, config: TraversalConfig | str = "baseline",
+def trace(accel, rays: Rays, config: TraversalConfig | str = "baseline",
           any_hit: bool = False, stats: bool = False) -> Hits:
     """Closest hit (or any hit with ``any_hit=True``) of every ray.
 
@@ -80,7 +88,7 @@ def trace(accel: Bvh2, rays: Rays, config: TraversalConfig | str = "baseline",
     return hits
 
 
-def finish_hits(accel: Bvh2, o, d, hitT, hitAddr) -> Hits:
+def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
     """Hits from a kernel's (hitT, hitAddr): triangle ids, and barycentrics from the raw
     vertices at the kernel's t (the same for every triangle test)."""
     t = backend()
@@ -95,7 +103,8 @@ def finish_hits(accel: Bvh2, o, d, hitT, hitAddr) -> Hits:
     inv = dr.rcp(d11 * d22 - d12 * d12)
     u = (d22 * dp1 - d12 * dp2) * inv
     v = (d11 * dp2 - d12 * dp1) * inv
-    tri = dr.select(hit, dr.gather(t.UInt32, accel.tri_index, slot, hit), 0xFFFFFFFF)
+    index = slot // accel.index_stride if accel.index_stride > 1 else slot
+    tri = dr.select(hit, dr.gather(t.UInt32, accel.tri_index, index, hit), 0xFFFFFFFF)
     out = Hits(t=dr.select(hit, hitT, dr.inf), tri=tri, u=dr.select(hit, u, 0.0),
                v=dr.select(hit, v, 0.0), hit=hit)
     return out.eval()

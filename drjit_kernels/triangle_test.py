@@ -19,18 +19,26 @@ def ray_setup(test: str, d):
 
 def test_slot(test: str, accel_tris, accel_verts, slot, o, d, tmin, hitT, setup, active=True):
     """(terminator, hit, t) for the record at float4 ``slot`` (lanes in ``active`` fetch)."""
-    Array3f, UInt32 = backend().Array3f, backend().UInt32
+    UInt32 = backend().UInt32
     buf = accel_tris if test == "woop" else accel_verts
     r0 = fetch4(buf, slot, active)
     terminator = dr.reinterpret_array(UInt32, r0.x) == TERMINATOR_BITS
-    r1 = fetch4(buf, slot + 1, active & ~terminator)
-    r2 = fetch4(buf, slot + 2, active & ~terminator)
+    hit, t = intersect_record(test, buf, slot, r0, o, d, tmin, hitT, setup, active & ~terminator)
+    return terminator, hit & ~terminator, t
+
+
+def intersect_record(test: str, buf, slot, r0, o, d, tmin, hitT, setup, active=True):
+    """(hit, t) of the triangle record at float4 ``slot`` of ``buf`` (Woop rows for
+    ``woop``, else raw vertices), whose first float4 ``r0`` is already fetched (or None)."""
+    Array3f = backend().Array3f
+    if r0 is None:
+        r0 = fetch4(buf, slot, active)
+    r1 = fetch4(buf, slot + 1, active)
+    r2 = fetch4(buf, slot + 2, active)
     if test == "woop":
         hit, t, _, _ = intersect_woop(r0, r1, r2, o, d, tmin, hitT)
-    else:
-        v0, v1, v2 = (Array3f(r.x, r.y, r.z) for r in (r0, r1, r2))
-        if test == "moller_trumbore":
-            hit, t = intersect_moller_trumbore(v0, v1, v2, o, d, tmin, hitT)
-        else:
-            hit, t = intersect_watertight(v0, v1, v2, o, setup, tmin, hitT)
-    return terminator, hit & ~terminator, t
+        return hit, t
+    v0, v1, v2 = (Array3f(r.x, r.y, r.z) for r in (r0, r1, r2))
+    if test == "moller_trumbore":
+        return intersect_moller_trumbore(v0, v1, v2, o, d, tmin, hitT)
+    return intersect_watertight(v0, v1, v2, o, setup, tmin, hitT)

@@ -1,0 +1,253 @@
+"""Layout ``cwbvh8``: the compressed 8-wide BVH of Ylitie, Karras & Laine (HPG 2017).
+
+A node is 80 bytes, five float4 (20 words; words 3..19 hold integer bits):
+
+    w0..w2   p: the node box's minimum corner (float32)
+    w3       e.x | e.y << 8 | e.z << 16 | imask << 24
+    w4       childBase: index of the node's first inner child
+    w5       triBase: index of the node's first triangle
+    w6, w7   meta[0..7], one byte per child slot
+    w8..w19  qlo.x, qlo.y, qlo.z, qhi.x, qhi.y, qhi.z: 8 bytes each (two words)
+
+Child ``i``'s box is ``p + q[i] * 2^(e - 127)`` per axis, ``e`` a biased float exponent, so
+the scale is a power of two and quantising is exact arithmetic. Quantisation rounds
+outwards: a quantised box always contains the real one.
+
+``meta`` is 0 for an empty slot, ``0b001 << 5 | (24 + i)`` for an inner child in slot
+``i`` (``imask`` bit ``i`` set), and ``unary(count) << 5 | offset`` for a leaf child of
+``count`` <= 3 triangles at ``triBase + offset`` (offset < 24). A node's inner children
+are stored consecutively in slot order from ``childBase``; its leaves' triangles
+consecutively from ``triBase``. Slots are assigned by octant: slot ``s`` holds the child
+a ray whose direction has the signs of ``s`` (bit 2: x < 0, bit 1: y, bit 0: z) meets
+first, so visiting slots in the order ``s ^ octant`` is close to front to back.
+
+Triangles are Woop records (3 float4, as bvh2, no terminators) and raw vertex records in
+parallel arrays; ``tri_index`` maps a triangle to the input id.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .backend import backend, upload
+from .bvh import BVH
+from .fetch import texture_buffer
+from .woop import woopify
+
+WIDTH = 8
+MAX_LEAF = 3
+#: words (float4 = 4 words) per node.
+NODE_WORDS = 20
+#: the node group that starts a traversal: the root as the only "inner child hit".
+ROOT_GROUP = 0x80000000
+
+
+@dataclass
+class Cwbvh8:
+    """Device buffers of the cwbvh8 layout, plus what the host needs to know about them."""
+    nodes: object          # Float, 20 words per node
+    tris: object           # Float, 12 per triangle: Woop records
+    verts: object          # Float, 12 per triangle: raw vertex records
+    tri_index: object      # UInt32, one per triangle
+    n_nodes: int
+    n_slots: int           # float4 slots of the triangle arrays (3 per triangle)
+    n_triangles: int
+    depth: int
+    stack_size: int
+    backend: str
+    bvh: BVH
+    wide: object           # the collapse_wide.WideBVH it was packed from
+    layout: str = "cwbvh8"
+    index_stride: int = 3  # float4 slots per tri_index entry
+    _textures: dict = None
+
+    def sources(self, cfg):
+        """(nodes, tris, verts) as the kernel of ``cfg`` reads them (see Bvh2.sources)."""
+        def tex(name):
+            if self._textures is None:
+                self._textures = {}
+            if name not in self._textures:
+                self._textures[name] = texture_buffer(np.array(getattr(self, name)).reshape(-1, 4))
+            return self._textures[name]
+        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
+        tris = tex("tris") if cfg.triangle_fetch == "texture" and cfg.triangle_test == "woop" else self.tris
+        verts = tex("verts") if cfg.triangle_fetch == "texture" and cfg.triangle_test != "woop" else self.verts
+        return nodes, tris, verts
+
+    @property
+    def bytes(self) -> dict:
+        """Device memory one kernel reads: nodes, one triangle array, the triangle map."""
+        return {"nodes": 80 * self.n_nodes, "triangles": 16 * self.n_slots,
+                "tri_index": 4 * (self.n_slots // 3)}
+
+    def bytes_per_triangle(self) -> float:
+        return sum(self.bytes.values()) / max(self.n_triangles, 1)
+
+
+def octant_signs() -> np.ndarray:
+    """(8, 3): the direction signs of slot s (bit 2 of s: x < 0, bit 1: y, bit 0: z)."""
+    s = np.arange(WIDTH)
+    return np.stack([np.where(s & 4, -1.0, 1.0), np.where(s & 2, -1.0, 1.0),
+                     np.where(s & 1, -1.0, 1.0)], axis=1)
+
+
+def assign_slots(wide) -> np.ndarray:
+    """(W, 8) permutation: slot s of node w holds child ``perm[w, s]`` of the WideBVH.
+
+    The paper's greedy assignment: repeatedly take the (child, slot) pair of lowest cost
+    ``dot(child centroid - node centroid, slot direction)``; empty slots take the rest.
+    """
+    W = len(wide.child_kind)
+    filled = wide.child_kind > 0
+    centre = 0.5 * (wide.child_lo.astype(np.float64) + wide.child_hi)
+    node_centre = 0.5 * (wide.lo.astype(np.float64) + wide.hi)
+    cost = np.einsum("wcx,sx->wcs", centre - node_centre[:, None, :], octant_signs())
+    cost[~filled] = np.inf
+    perm = np.full((W, WIDTH), -1, np.int64)
+    child_free = filled.copy()
+    slot_free = np.ones((W, WIDTH), bool)
+    rows = np.arange(W)
+    for _ in range(WIDTH):
+        masked = np.where(child_free[:, :, None] & slot_free[:, None, :], cost, np.inf)
+        flat = masked.reshape(W, -1).argmin(axis=1)
+        c, s = flat // WIDTH, flat % WIDTH
+        ok = np.isfinite(masked.reshape(W, -1)[rows, flat])
+        perm[rows[ok], s[ok]] = c[ok]
+        child_free[rows[ok], c[ok]] = False
+        slot_free[rows[ok], s[ok]] = False
+    # Empty children fill the free slots (their order does not matter).
+    for w in np.flatnonzero((perm < 0).any(axis=1)):
+        empty = [c for c in range(WIDTH) if c not in set(perm[w])]
+        perm[w, perm[w] < 0] = empty
+    return perm
+
+
+def quantise(node_lo: np.ndarray, child_lo: np.ndarray, child_hi: np.ndarray, filled: np.ndarray):
+    """(p, e, qlo, qhi): origin (W,3) float32, biased exponents (W,3) uint8 and outward-
+    rounded child boxes (W,8,3) uint8, with p + q * 2^(e-127) enclosing every filled child."""
+    p = np.where(np.isfinite(node_lo), node_lo, 0.0).astype(np.float32) + np.float32(0.0)
+    big = np.where(filled[:, :, None], child_hi.astype(np.float64), -np.inf).max(axis=1)
+    extent = np.maximum(big - p, 0.0)
+    with np.errstate(divide="ignore"):
+        k = np.ceil(np.log2(extent / 255.0))
+    k = np.clip(np.where(np.isfinite(k), k, -126), -126, 127).astype(np.int64)
+    # float64 rounding of the log may leave 255 * 2^k a hair short: step up where it is.
+    k = np.where(255.0 * np.exp2(k) < extent, k + 1, k)
+    if (k > 127).any():
+        raise ValueError("the scene extent is too large for cwbvh8's 8-bit child boxes "
+                         "(a node spans more than 255 * 2^127)")
+    scale = np.exp2(k)[:, None, :]
+    lo = np.floor((child_lo.astype(np.float64) - p[:, None, :]) / scale)
+    hi = np.ceil((child_hi.astype(np.float64) - p[:, None, :]) / scale)
+    qlo = np.clip(lo, 0, 255).astype(np.uint8)
+    qhi = np.clip(hi, 0, 255).astype(np.uint8)
+    qlo[~filled] = 0
+    qhi[~filled] = 0
+    return p, (k + 127).astype(np.uint8), qlo, qhi
+
+
+def dequantise(p, e, qlo, qhi):
+    """Child boxes (W,8,3) as float32 ``p + q * scale``, as the kernel sees them."""
+    scale = np.exp2(e.astype(np.int64) - 127).astype(np.float32)[:, None, :]
+    return (p[:, None, :] + qlo.astype(np.float32) * scale,
+            p[:, None, :] + qhi.astype(np.float32) * scale)
+
+
+def _unary(count):
+    return (1 << count) - 1
+
+
+def pack_arrays(wide, vertices: np.ndarray, faces: np.ndarray):
+    """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (3T,4),
+    raw verts (3T,4), tri_index (T,) uint32 and the node order (new index -> wide node)."""
+    perm = assign_slots(wide)
+    W = len(perm)
+    take = lambda a: np.take_along_axis(a, perm.reshape(W, WIDTH, *([1] * (a.ndim - 2))), axis=1)
+    kind, child = take(wide.child_kind), take(wide.child_node)
+    clo, chi = take(wide.child_lo), take(wide.child_hi)
+    lfirst, lcount = take(wide.leaf_first), take(wide.leaf_count)
+    inner, leaf = kind == 1, kind == 2
+
+    # Breadth-first order: a node's inner children get consecutive indices in slot order.
+    order = np.zeros(W, np.int64)
+    new_index = np.full(W, -1, np.int64)
+    new_index[0] = 0
+    frontier, filled_to = np.array([0], np.int64), 1
+    while len(frontier):
+        kids = child[frontier][inner[frontier]]
+        new_index[kids] = filled_to + np.arange(len(kids))
+        order[filled_to:filled_to + len(kids)] = kids
+        filled_to += len(kids)
+        frontier = kids
+    if filled_to != W:
+        raise ValueError(f"the wide BVH has {W - filled_to} node(s) not reachable from the root")
+    kind, child, clo, chi = kind[order], child[order], clo[order], chi[order]
+    lfirst, lcount, inner, leaf = lfirst[order], lcount[order], inner[order], leaf[order]
+
+    n_inner = inner.sum(axis=1)
+    child_base = np.cumsum(n_inner) - n_inner + 1
+    refs = np.where(leaf, lcount, 0)
+    tri_base = np.cumsum(refs.sum(axis=1)) - refs.sum(axis=1)
+    offset = np.cumsum(refs, axis=1) - refs
+    if (refs.sum(axis=1) > 24).any():
+        raise ValueError("a cwbvh8 node holds more than 24 triangles")
+
+    slot = np.arange(WIDTH)[None, :]
+    meta = np.where(inner, (1 << 5) | (24 + slot),
+                    np.where(leaf, (_unary(lcount) << 5) | offset, 0)).astype(np.uint8)
+    imask = (inner.astype(np.uint32) << slot.astype(np.uint32)).sum(axis=1).astype(np.uint32)
+    p, e, qlo, qhi = quantise(wide.lo[order], clo, chi, kind > 0)
+
+    words = np.zeros((W, NODE_WORDS), np.uint32)
+    words[:, 0:3] = p.view(np.uint32)
+    words[:, 3] = e[:, 0] | (e[:, 1].astype(np.uint32) << 8) | (e[:, 2].astype(np.uint32) << 16) | (imask << 24)
+    words[:, 4] = child_base
+    words[:, 5] = tri_base
+    words[:, 6:8] = np.ascontiguousarray(meta).view(np.uint32)
+    for a, q in enumerate((qlo, qhi)):
+        for axis in range(3):
+            col = 8 + 6 * a + 2 * axis
+            words[:, col:col + 2] = np.ascontiguousarray(q[:, :, axis]).view(np.uint32)
+
+    # Triangles in node order, each node's leaves in slot order.
+    leaf_w, leaf_s = np.nonzero(leaf)
+    cnt = lcount[leaf_w, leaf_s].astype(np.int64)
+    rank = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    ref = np.repeat(lfirst[leaf_w, leaf_s].astype(np.int64), cnt) + rank
+    dest = np.repeat(tri_base[leaf_w] + offset[leaf_w, leaf_s], cnt) + rank
+    T = int(refs.sum())
+    tri_index = np.zeros(max(T, 1), np.uint32)
+    tri_index[dest] = wide.leaf_prims[ref]
+    prim = tri_index[:T].astype(np.int64)
+    f = np.asarray(faces, np.int64)[prim]
+    v = np.asarray(vertices, np.float32)
+    tris = np.zeros((max(T, 1), 3, 4), np.float32)
+    verts = np.zeros((max(T, 1), 3, 4), np.float32)
+    if T:
+        tris[:T] = woopify(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+        for k in range(3):
+            verts[:T, k, :3] = v[f[:, k]] + np.float32(0.0)
+    return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
+
+
+def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64,
+                wide=None) -> Cwbvh8:
+    """Collapse ``bvh`` to 8 wide (SAH-optimal, Ylitie et al. Sec. 3.1) and upload it.
+
+    Raises ValueError when the wide tree is deeper than a ``stack_size`` stack can hold
+    (each wide level pushes at most one node group).
+    """
+    if wide is None:
+        from .collapse_wide import collapse_to_wide
+        wide = collapse_to_wide(bvh, width=WIDTH, max_leaf=MAX_LEAF, vertices=vertices, faces=faces)
+    if wide.depth > stack_size - 1:
+        raise ValueError(f"the 8-wide BVH has depth {wide.depth}, too deep for a traversal stack "
+                         f"of {stack_size} entries (needs stack_size >= {wide.depth + 1})")
+    nodes, tris, verts, tri_index, _ = pack_arrays(wide, vertices, faces)
+    t = backend()
+    return Cwbvh8(nodes=upload(nodes.reshape(-1), t.Float), tris=upload(tris.reshape(-1), t.Float),
+                  verts=upload(verts.reshape(-1), t.Float), tri_index=upload(tri_index, t.UInt32),
+                  n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
+                  depth=int(wide.depth), stack_size=stack_size, backend=t.name, bvh=bvh, wide=wide)

@@ -1,0 +1,78 @@
+"""The work at a cwbvh8 node (Ylitie et al. 2017, Sec. 4): fetch its 80 bytes, decode the
+eight quantised child boxes, test them, and return the hit children as two groups.
+
+A group is a (base, bits) pair. The node group holds the hit inner children in bits
+24..31, at bit ``24 + (slot ^ octinv)``, so that taking the highest bit first visits the
+slot of the ray's octant first; its low 8 bits carry the node's ``imask``, from which a
+child's index is ``childBase + popc(imask & below(slot))``. The triangle group holds one
+bit per triangle of the hit leaf children (bits 0..23), relative to ``triBase``.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+
+from .backend import backend
+from .fetch import fetch4
+from .layout_cwbvh8 import WIDTH
+from .ray_box import vmax, vmin
+
+
+def ray_octant_inverse(idir):
+    """``octinv`` = 7 - octant, octant bits set where the ray goes negative (x: 4, y: 2,
+    z: 1). The sign is read from idir, which is what the slab test sees (a -0.0
+    direction component has a negative idir)."""
+    UInt32 = backend().UInt32
+    octant = (dr.select(idir.x < 0.0, UInt32(4), 0) | dr.select(idir.y < 0.0, UInt32(2), 0)
+              | dr.select(idir.z < 0.0, UInt32(1), 0))
+    return 7 - octant
+
+
+def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
+                    stats: bool = False):
+    """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
+    ``nodeIdx`` (UInt32) as a node group and a triangle group; ``leafHits`` counts the
+    leaf children hit (with ``stats``, else None)."""
+    t = backend()
+    UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
+    u = lambda x: dr.reinterpret_array(UInt32, x)
+    addr = nodeIdx * 5
+    n0, n1, n2, n3, n4 = (fetch4(nodes, addr + k) for k in range(5))
+
+    w3 = u(n0.w)
+    scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
+    adj_idir = [scale[a] * idir[a] for a in range(3)]
+    adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
+    imask = w3 >> 24
+    childBase, triBase = u(n1.x), u(n1.y)
+    meta = (u(n1.z), u(n1.w))
+    qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
+    qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
+    # Per axis, the near plane of a ray going negative is the box's high side.
+    neg = [idir[a] < 0.0 for a in range(3)]
+    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
+    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
+
+    if int_minmax:
+        i = lambda x: dr.reinterpret_array(Int32, x)
+        lower, upper = i(tmin), i(hitT)
+    else:
+        i = lambda x: x
+        lower, upper = tmin, hitT
+    hitmask = dr.zeros(UInt32, dr.width(nodeIdx))
+    leafHits = dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None
+    for c in range(WIDTH):
+        h, shift = c // 4, 8 * (c % 4)
+        plane = lambda words, a: dr.fma(Float((words[a][h] >> shift) & 0xFF), adj_idir[a], adj_orig[a])
+        tnear = [i(plane(near, a)) for a in range(3)]
+        tfar = [i(plane(far, a)) for a in range(3)]
+        entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
+        exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
+        m = (meta[h] >> shift) & 0xFF
+        inner = (m & 0x18) == 0x18
+        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+        hit = entry <= exit_
+        hitmask |= dr.select(hit, (m >> 5) << bitIndex, 0)
+        if stats:
+            leafHits += dr.select(hit & ~inner & (m != 0), 1, 0)
+    return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits
