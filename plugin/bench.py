@@ -244,6 +244,8 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
                 "ao_radius": ao_radius if ray_type == "ao" else None,
                 "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
                 "bytes_per_triangle": accel_for(cfg).bytes_per_triangle(),
+                "layout_bytes": accel_for(cfg).bytes,
+                "wide_bvh": accel_for(cfg).wide.stats() if cfg.layout == "cwbvh8" else None,
                 "stats": counters,
             })
     return rows

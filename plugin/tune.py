@@ -16,8 +16,9 @@ from drjit_kernels.tuning import store
 
 from .bench import bench_scene
 
-#: flags the tuner varies (stack_size and layout change memory, not the kernel's logic).
-TUNED = ("loop", "postpone", "persistent", "int_minmax", "node_fetch", "triangle_fetch",
+#: flags the tuner varies (stack_size changes memory, not the kernel's logic). The layout
+#: comes first: postpone does not apply to cwbvh8, so a later layout step could not try it.
+TUNED = ("layout", "loop", "postpone", "persistent", "int_minmax", "node_fetch", "triangle_fetch",
          "triangle_test")
 
 

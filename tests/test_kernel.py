@@ -23,7 +23,12 @@ def _configs():
     for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
         for base in out[i::7]:
             out.append(base.replace(node_fetch=node, triangle_fetch=tri))
-    return out
+    # the compressed 8-wide layout: every flag that applies to it
+    wide = [c.replace(layout="cwbvh8") for c in out if c.postpone == 0 and c.node_fetch == "gather"
+            and c.triangle_fetch == "gather"]
+    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
+        wide += [c.replace(node_fetch=node, triangle_fetch=tri) for c in wide[i:24:5]]
+    return out + wide
 
 
 ALL_CONFIGS = _configs()
@@ -31,7 +36,10 @@ CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
            dk.TraversalConfig(loop="if_if", triangle_test="watertight", persistent=True),
            dk.TraversalConfig(postpone=2, triangle_test="moller_trumbore", int_minmax=True,
                               node_fetch="texture"),
-           dk.TraversalConfig(postpone=1, persistent=True, triangle_fetch="texture")]
+           dk.TraversalConfig(postpone=1, persistent=True, triangle_fetch="texture"),
+           dk.TraversalConfig(layout="cwbvh8", int_minmax=True),
+           dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight", persistent=True)]
+LAYOUTS = ("bvh2", "cwbvh8")
 
 
 def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
@@ -64,7 +72,7 @@ def rays(seed, n, v):
 
 def check(v, f, o, d, tmin, tmax, cfg):
     bvh = dk.build(v, f, cache=False)
-    acc = dk.pack(bvh)
+    acc = dk.pack(bvh, layout=cfg.layout)
     h = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax), cfg).numpy()
     bad = unexplained_mismatches(o, d, tmin, tmax, v, f, h["hit"], h["tri"], h["t"])
     assert len(bad) == 0, f"{len(bad)} rays differ from brute force, e.g. ray {bad[:5]}"
@@ -77,7 +85,7 @@ def check(v, f, o, d, tmin, tmax, cfg):
     return h, bi
 
 
-@pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.loop}-p{c.postpone}-{c.triangle_test}"
+@pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.layout}-{c.loop}-p{c.postpone}-{c.triangle_test}"
                          f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}")
 def test_every_flag_combination(cfg):
     v, f = soup(5)
@@ -110,37 +118,42 @@ def test_degenerate_and_coplanar_triangles(cfg):
     check(v, f, o, d, 0.0, np.inf, cfg)
 
 
-def test_single_triangle_and_lone_leaf():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_single_triangle_and_lone_leaf(layout):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
     f = np.array([[0, 1, 2]], np.uint32)
     o = np.array([[0.2, 0.2, 1], [0.8, 0.8, 1], [0.2, 0.2, -1]], np.float32)
     d = np.array([[0, 0, -1], [0, 0, -1], [0, 0, 1]], np.float32)
-    h = dk.trace(dk.pack(dk.build(v, f, cache=False)), dk.Rays.from_numpy(o, d)).numpy()
+    h = dk.trace(dk.pack(dk.build(v, f, cache=False), layout=layout), dk.Rays.from_numpy(o, d),
+                 f"baseline:layout={layout}").numpy()
     assert h["hit"].tolist() == [True, False, True]
     assert h["tri"][0] == 0 and abs(h["t"][0] - 1) < 1e-6
     # Mitsuba's barycentrics: p = (1-u-v) v0 + u v1 + v v2
     assert abs(h["u"][0] - 0.2) < 1e-6 and abs(h["v"][0] - 0.2) < 1e-6
 
 
-def test_empty_scene_all_misses():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_empty_scene_all_misses(layout):
     v = np.zeros((0, 3), np.float32)
     f = np.zeros((0, 3), np.uint32)
     o, d = rays(1, 100, np.zeros((1, 3), np.float32))
     for any_hit in (False, True):
-        h = dk.trace(dk.pack(dk.build(v, f, cache=False)), dk.Rays.from_numpy(o, d), any_hit=any_hit).numpy()
+        h = dk.trace(dk.pack(dk.build(v, f, cache=False), layout=layout), dk.Rays.from_numpy(o, d),
+                     f"baseline:layout={layout}", any_hit=any_hit).numpy()
         assert not h["hit"].any()
         assert (h["tri"] == dk.NO_HIT).all()
 
 
-def test_invalid_rays_miss():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_invalid_rays_miss(layout):
     v, f = soup(2, m=50)
-    acc = dk.pack(dk.build(v, f, cache=False))
+    acc = dk.pack(dk.build(v, f, cache=False), layout=layout)
     nan = np.float32(np.nan)
     o = np.array([[0, 0, 0], [nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]], np.float32)
     d = np.array([[1, 0, 0], [1, 0, 0], [0, 0, 0], [np.inf, 0, 0], [0, 1, 0]], np.float32)
     tmin = np.array([0, 0, 0, 0, 5], np.float32)
     tmax = np.array([np.nan, np.inf, np.inf, np.inf, 1], np.float32)   # NaN tmax; tmin > tmax
-    h = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax)).numpy()
+    h = dk.trace(acc, dk.Rays.from_numpy(o, d, tmin, tmax), f"baseline:layout={layout}").numpy()
     assert not h["hit"].any()
 
 
@@ -156,6 +169,21 @@ def test_stack_too_small_is_an_error_at_pack_time():
     bvh = dk.build(v, f, cache=False)
     with pytest.raises(ValueError, match="stack"):
         dk.pack(bvh, stack_size=bvh.depth)
+    wide = dk.pack(bvh, layout="cwbvh8")
+    with pytest.raises(ValueError, match="stack"):
+        dk.pack(bvh, layout="cwbvh8", stack_size=wide.depth)
+
+
+def test_layout_mismatch_and_inapplicable_flags_are_errors():
+    v, f = soup(4, m=50)
+    acc = dk.pack(dk.build(v, f, cache=False), layout="cwbvh8")
+    o, d = rays(4, 16, v)
+    with pytest.raises(ValueError, match="layout"):
+        dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline")
+    with pytest.raises(ValueError, match="postpone"):
+        dk.TraversalConfig(layout="cwbvh8", postpone=1)
+    with pytest.raises(ValueError, match="layout"):
+        dk.TraversalConfig(layout="bvh4")
 
 
 def _kernel_ir(acc, rays, cfg, stats=False):
@@ -186,11 +214,24 @@ def test_each_flag_changes_the_kernel_and_stats_are_free_when_off():
     assert _kernel_ir(acc, r, base) == ir
 
 
-@pytest.mark.parametrize("cfg", CONFIGS[:3])
+def test_each_flag_changes_the_cwbvh8_kernel():
+    v, f = soup(3, m=100)
+    o, d = rays(3, 256, v)
+    acc = dk.pack(dk.build(v, f, cache=False), layout="cwbvh8")
+    r = dk.Rays.from_numpy(o, d)
+    base = dk.TraversalConfig(layout="cwbvh8")
+    ir = _kernel_ir(acc, r, base)
+    for change in ({"loop": "if_if"}, {"int_minmax": True}, {"triangle_test": "moller_trumbore"},
+                   {"triangle_test": "watertight"}, {"stack_size": 32}, {"persistent": True},
+                   {"node_fetch": "texture"}, {"triangle_fetch": "texture"}):
+        assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3] + CONFIGS[-2:])
 def test_stats_counters(cfg):
     v, f = soup(8)
     o, d = rays(8, 2000, v)
-    acc = dk.pack(dk.build(v, f, cache=False))
+    acc = dk.pack(dk.build(v, f, cache=False), layout=cfg.layout)
     plain = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg).numpy()
     h = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg, stats=True)
     s = {k: np.array(x) for k, x in h.stats.items()}

@@ -18,7 +18,8 @@ def rows_of(name, shared_scene):
     if name not in _rows:
         ref = shared_scene(name)
         opts = BenchOptions(resolution=(192, 144), spp2=4, warmup=0, repeats=1,
-                            configs=("baseline", "kepler"))
+                            configs=("baseline", "kepler", "baseline:layout=cwbvh8",
+                                     "auto:layout=cwbvh8:loop=if_if:int_minmax=true"))
         _rows[name] = bench_scene(ref, opts)
     return _rows[name]
 
@@ -50,7 +51,9 @@ def test_every_flag_value_agrees_with_mitsuba_and_baseline(shared_scene):
     from drjit_kernels.config import ablation_specs
     specs = list(dict.fromkeys(ablation_specs("baseline") + ablation_specs("kepler") + [
         "kepler:persistent=true:node_fetch=texture:triangle_fetch=texture",
-        "baseline:loop=if_if:persistent=true:triangle_test=watertight:int_minmax=true"]))
+        "baseline:loop=if_if:persistent=true:triangle_test=watertight:int_minmax=true",
+        "baseline:layout=cwbvh8:persistent=true:node_fetch=texture:triangle_fetch=texture",
+        "baseline:layout=cwbvh8:loop=if_if:triangle_test=moller_trumbore:int_minmax=true"]))
     opts = BenchOptions(resolution=(96, 72), spp2=2, warmup=0, repeats=1, configs=tuple(specs),
                         stats=False)
     rows = bench_scene(shared_scene("sibenik"), opts)
