@@ -33,6 +33,7 @@ import numpy as np
 
 from .backend import backend, upload
 from .bvh import BVH
+from .collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from .fetch import texture_buffer
 from .woop import woopify
 
@@ -58,7 +59,7 @@ class Cwbvh8:
     stack_size: int
     backend: str
     bvh: BVH
-    wide: object           # the collapse_wide.WideBVH it was packed from
+    wide: WideBVH          # the 8-wide tree it was packed from
     layout: str = "cwbvh8"
     index_stride: int = 3  # float4 slots per tri_index entry
     _textures: dict = None
@@ -93,7 +94,7 @@ def octant_signs() -> np.ndarray:
                      np.where(s & 1, -1.0, 1.0)], axis=1)
 
 
-def assign_slots(wide) -> np.ndarray:
+def assign_slots(wide: WideBVH) -> np.ndarray:
     """(W, 8) permutation: slot s of node w holds child ``perm[w, s]`` of the WideBVH.
 
     The paper's greedy assignment: repeatedly take the (child, slot) pair of lowest cost
@@ -159,7 +160,7 @@ def _unary(count):
     return (1 << count) - 1
 
 
-def pack_arrays(wide, vertices: np.ndarray, faces: np.ndarray):
+def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray):
     """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (3T,4),
     raw verts (3T,4), tri_index (T,) uint32 and the node order (new index -> wide node)."""
     perm = assign_slots(wide)
@@ -168,7 +169,7 @@ def pack_arrays(wide, vertices: np.ndarray, faces: np.ndarray):
     kind, child = take(wide.child_kind), take(wide.child_node)
     clo, chi = take(wide.child_lo), take(wide.child_hi)
     lfirst, lcount = take(wide.leaf_first), take(wide.leaf_count)
-    inner, leaf = kind == 1, kind == 2
+    inner, leaf = kind == INNER, kind == LEAF
 
     # Breadth-first order: a node's inner children get consecutive indices in slot order.
     order = np.zeros(W, np.int64)
@@ -233,14 +234,13 @@ def pack_arrays(wide, vertices: np.ndarray, faces: np.ndarray):
 
 
 def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64,
-                wide=None) -> Cwbvh8:
+                wide: WideBVH | None = None) -> Cwbvh8:
     """Collapse ``bvh`` to 8 wide (SAH-optimal, Ylitie et al. Sec. 3.1) and upload it.
 
     Raises ValueError when the wide tree is deeper than a ``stack_size`` stack can hold
     (each wide level pushes at most one node group).
     """
     if wide is None:
-        from .collapse_wide import collapse_to_wide
         wide = collapse_to_wide(bvh, width=WIDTH, max_leaf=MAX_LEAF, vertices=vertices, faces=faces)
     if wide.depth > stack_size - 1:
         raise ValueError(f"the 8-wide BVH has depth {wide.depth}, too deep for a traversal stack "
