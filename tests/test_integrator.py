@@ -303,3 +303,15 @@ def test_builder_property():
     assert ok.builder == "sbvh"
     with pytest.raises(Exception, match="builder"):
         mi.load_dict({"type": "traversal", "builder": "octree"})
+
+
+def test_layout_property_renders_cwbvh8_like_bvh2():
+    scene = small_scene()
+    for rays in ("primary", "ao"):
+        wide, integ = render(scene, rays=rays, samples=2, ao_radius=1.0, layout="cwbvh8",
+                             int_minmax=True)
+        assert integ.config.layout == "cwbvh8"
+        narrow, _ = render(scene, rays=rays, samples=2, ao_radius=1.0)
+        assert np.array_equal(wide, narrow), rays
+    with pytest.raises(Exception, match="postpone"):
+        load_integrator(layout="cwbvh8", config="kepler")
