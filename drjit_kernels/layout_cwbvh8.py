@@ -133,7 +133,8 @@ def quantise(node_lo: np.ndarray, child_lo: np.ndarray, child_hi: np.ndarray, fi
     extent = np.maximum(big - p, 0.0)
     with np.errstate(divide="ignore"):
         k = np.ceil(np.log2(extent / 255.0))
-    k = np.clip(np.where(np.isfinite(k), k, -126), -126, 127).astype(np.int64)
+    # 2^-100 at the least: the kernel scales by 2^-8 more and must stay clear of denormals.
+    k = np.clip(np.where(np.isfinite(k), k, -100), -100, 127).astype(np.int64)
     # float64 rounding of the log may leave 255 * 2^k a hair short: step up where it is.
     k = np.where(255.0 * np.exp2(k) < extent, k + 1, k)
     if (k > 127).any():

@@ -28,6 +28,21 @@ def ray_octant_inverse(idir):
     return 7 - octant
 
 
+#: float bits of 2^23: OR-ing a byte into its low mantissa bits gives 2^23 + byte, exactly.
+MAGIC_BITS = 0x4B000000
+MAGIC = 8388608.0
+
+
+def quantised_planes(word):
+    """The four bytes of ``word`` as exact floats, each with the factor its position
+    leaves in it: byte 0 and byte 1 are masked in place (byte 1 reads as 256 x its value,
+    which the caller folds into its scale), bytes 2 and 3 are shifted down first. This
+    avoids int-to-float conversions, which run at a fraction of the ALU rate on GPUs."""
+    t = backend()
+    f = lambda bits: dr.reinterpret_array(t.Float, bits | MAGIC_BITS) - MAGIC
+    return (f(word & 0xFF), f(word & 0xFF00), f((word >> 16) & 0xFF), f(word >> 24))
+
+
 def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
                     stats: bool = False):
     """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
@@ -42,6 +57,7 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     w3 = u(n0.w)
     scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
     adj_idir = [scale[a] * idir[a] for a in range(3)]
+    adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256
     adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
     imask = w3 >> 24
     childBase, triBase = u(n1.x), u(n1.y)
@@ -50,8 +66,10 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
     # Per axis, the near plane of a ray going negative is the box's high side.
     neg = [idir[a] < 0.0 for a in range(3)]
-    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
-    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
+    near = [[quantised_planes(dr.select(neg[a], qhi[a][h], qlo[a][h])) for h in range(2)]
+            for a in range(3)]
+    far = [[quantised_planes(dr.select(neg[a], qlo[a][h], qhi[a][h])) for h in range(2)]
+           for a in range(3)]
 
     if int_minmax:
         i = lambda x: dr.reinterpret_array(Int32, x)
@@ -59,20 +77,29 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     else:
         i = lambda x: x
         lower, upper = tmin, hitT
+    # Four children at a time (SWAR): inner children get bit 24 + (slot ^ octinv), leaf
+    # children their triangles' unary mask at their offset.
+    octinv4 = octinv * 0x01010101
+    bitIndex4, childBits4 = [], []
+    for h in range(2):
+        m4 = meta[h]
+        inner4 = (m4 & (m4 << 1)) & 0x10101010
+        bitIndex4.append((m4 ^ (octinv4 & ((inner4 >> 4) * 0xFF))) & 0x1F1F1F1F)
+        childBits4.append((m4 >> 5) & 0x07070707)
+
     hitmask = dr.zeros(UInt32, dr.width(nodeIdx))
     leafHits = dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None
     for c in range(WIDTH):
-        h, shift = c // 4, 8 * (c % 4)
-        plane = lambda words, a: dr.fma(Float((words[a][h] >> shift) & 0xFF), adj_idir[a], adj_orig[a])
-        tnear = [i(plane(near, a)) for a in range(3)]
-        tfar = [i(plane(far, a)) for a in range(3)]
+        h, j = c // 4, c % 4
+        a_idir = [adj_idir_hi[a] if j == 1 else adj_idir[a] for a in range(3)]
+        tnear = [i(dr.fma(near[a][h][j], a_idir[a], adj_orig[a])) for a in range(3)]
+        tfar = [i(dr.fma(far[a][h][j], a_idir[a], adj_orig[a])) for a in range(3)]
         entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
         exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
-        m = (meta[h] >> shift) & 0xFF
-        inner = (m & 0x18) == 0x18
-        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
         hit = entry <= exit_
-        hitmask |= dr.select(hit, (m >> 5) << bitIndex, 0)
+        bitIndex = (bitIndex4[h] >> (8 * j)) & 0xFF if j < 3 else bitIndex4[h] >> 24
+        childBits = (childBits4[h] >> (8 * j)) & 0xFF if j < 3 else childBits4[h] >> 24
+        hitmask |= dr.select(hit, childBits << bitIndex, 0)
         if stats:
-            leafHits += dr.select(hit & ~inner & (m != 0), 1, 0)
+            leafHits += dr.select(hit & (childBits != 0) & (bitIndex < 24), 1, 0)
     return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits

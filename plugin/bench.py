@@ -159,7 +159,8 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)
     soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported)
-    progress.stage(f"{ref.name}: building BVH ({soup.n_triangles:,} triangles)", total=soup.n_triangles)
+    progress.stage(f"{ref.name}: building BVH ({opts.builder}, {soup.n_triangles:,} triangles)",
+                   total=soup.n_triangles)
     t0 = time.perf_counter()
     bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build)
     build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0
@@ -192,7 +193,8 @@ def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
     accel_for, ao_radius, build_seconds = setup.accel_for, setup.ao_radius, setup.build_seconds
 
     rows = []
-    common = {"scene": ref.name, "triangles": soup.n_triangles, "build_seconds": build_seconds,
+    common = {"scene": ref.name, "triangles": soup.n_triangles, "builder": opts.builder,
+              "build_seconds": build_seconds,
               "bvh": bvh.stats(), "resolution": list(opts.resolution or
                                                      scene.sensors()[0].film().crop_size()),
               "skipped_shapes": soup.skipped}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import sys
 
@@ -58,7 +59,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 / 2)")
     b.add_argument("--no-sort", action="store_true", help="do not sort secondary rays")
     b.add_argument("--batch", type=_positive_int, default=1 << 20, help="secondary rays per batch")
-    b.add_argument("--builder", default="sah", help="BVH builder")
+    b.add_argument("--builder", default="sah",
+                   help="BVH builder(s), comma-separated: sah, sweep, sbvh (each scene is run once per builder)")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
     b.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
@@ -124,19 +126,25 @@ def cmd_bench(args, console):
                         repeats=args.repeats or (10 if cuda else 3), sort=not args.no_sort,
                         batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
                         skip_unsupported=args.skip_unsupported, overrides=overrides)
+    from drjit_kernels.build import BUILDERS
+    builders = [b.strip() for b in args.builder.split(",") if b.strip()]
+    for b in builders:
+        if b not in BUILDERS:
+            raise ValueError(f"--builder {b!r} is not a builder; valid builders: {', '.join(sorted(BUILDERS))}")
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
     rows, failed, interrupted = [], [], False
     started = datetime.datetime.now(datetime.timezone.utc)
     with BenchProgress(console) as progress:
-        for ref in refs:
+        for ref, builder in ((r, b) for r in refs for b in builders):
             try:
-                rows.extend(bench_scene(ref, opts, progress))
+                rows.extend(bench_scene(ref, dataclasses.replace(opts, builder=builder), progress))
             except KeyboardInterrupt:
                 interrupted = True
                 break
             except Exception as e:        # report the scene, keep going with the others
-                failed.append({"scene": ref.name, "error": f"{type(e).__name__}: {e}"})
-                console.print(f"[bold red]{ref.name} failed:[/] {e}", highlight=False)
+                failed.append({"scene": ref.name, "builder": builder, "error": f"{type(e).__name__}: {e}"})
+                console.print(f"[bold red]{ref.name} ({builder}) failed:[/] {e}", highlight=False)
+    opts.builder = ",".join(builders)
     doc = result_document(rows, variant, opts, started)
     doc["failed_scenes"] = failed
     if interrupted:

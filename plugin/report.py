@@ -45,9 +45,11 @@ def print_table(console, doc):
                       ("ours", "right"), ("Mitsuba", "right"), ("ratio", "right"),
                       ("hit", "right"), ("tri", "right"), ("t err", "right")):
         table.add_column(col, justify=just, overflow="fold")
+    several = len({r.get("builder") for r in doc["runs"]}) > 1
     for r in doc["runs"]:
         ours, theirs = r["mrays_per_s"], r["mitsuba_mrays_per_s"]
-        table.add_row(r["scene"], r["ray_type"], r["config"], f"{r['rays']:,}",
+        config = f"{r['config']} ({r.get('builder')})" if several else r["config"]
+        table.add_row(r["scene"], r["ray_type"], config, f"{r['rays']:,}",
                       f"{ours:.1f}" if ours else "-", f"{theirs:.1f}" if theirs else "-",
                       f"{ours / theirs:.2f}x" if ours and theirs else "-",
                       _pct(r["hit_agreement"]), _pct(r["triangle_agreement"]),

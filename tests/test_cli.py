@@ -27,8 +27,28 @@ def test_bench_json_schema(tmp_path):
     assert doc["runs"][1]["flags"]["postpone"] == 2
 
 
+def test_bench_several_builders_and_layouts_in_one_run(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    rc = main(["bench", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+               "--rays", "primary,ao", "--builder", "sah,sweep",
+               "--configs", "baseline,baseline:layout=cwbvh8", "--json", str(out)])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["options"]["builder"] == "sah,sweep"
+    assert [(r["builder"], r["ray_type"], r["config"]) for r in doc["runs"]] == [
+        (b, t, c) for b in ("sah", "sweep") for t in ("primary", "ao")
+        for c in ("baseline", "baseline:layout=cwbvh8")]
+    for r in doc["runs"]:
+        assert r["bvh"]["builder"] == r["builder"] and r["hit_agreement"] >= 0.999
+        assert set(r["layout_bytes"]) == {"nodes", "triangles", "tri_index"}
+        assert (r["wide_bvh"] is not None) == (r["flags"]["layout"] == "cwbvh8")
+    assert "baseline (sweep)" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("argv,message", [
     (["bench", "--configs", "warp9"], "valid presets"),
+    (["bench", "--builder", "sah,octree"], "valid builders"),
+    (["bench", "--configs", "kepler:layout=cwbvh8"], "postpone"),
     (["bench", "--configs", "kepler:loop=spiral"], "valid values"),
     (["bench", "--configs", "kepler:wobble=1"], "valid flags"),
     (["bench", "--configs", "kepler:loop=if_if"], "postpone"),

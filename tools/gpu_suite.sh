@@ -28,10 +28,8 @@ wide=baseline:layout=cwbvh8:int_minmax=true
 if [ "$phase" = all ] || [ "$phase" = 3 ]; then
     run bench sibenik crytek_sponza --variant cuda_ad_rgb --json "$out/cwbvh8.json" \
         --configs auto,baseline:layout=cwbvh8,$wide,$wide:loop=if_if,$wide:persistent=true,$wide:node_fetch=texture,$wide:triangle_test=watertight
-    for builder in sweep sbvh; do
-        run bench sibenik crytek_sponza --variant cuda_ad_rgb --builder $builder \
-            --configs auto,$wide --json "$out/builder_$builder.json"
-    done
+    run bench sibenik crytek_sponza --variant cuda_ad_rgb --builder sah,sweep,sbvh \
+        --configs auto,$wide --json "$out/builders.json"
 fi
 if [ "$phase" = all ] || [ "$phase" = 2 ] || [ "$phase" = 4 ]; then
     run tune sibenik crytek_sponza --variant cuda_ad_rgb --res 512x384 --spp2 8 --json "$out/tune.json"

@@ -1,0 +1,173 @@
+"""Variants of the cwbvh8 kernel and of its tree, side by side on one device and the same
+rays, with bvh2's best configuration and Mitsuba as references: what each design choice
+buys. Also saves the PTX of each variant's AO kernel and, where ptxas is installed, its
+register count, spills and SASS instruction mix.
+
+    python tools/cwbvh8_variants.py --variant cuda_ad_rgb --out DIR sibenik crytek_sponza
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import drjit as dr
+
+import plugin
+from plugin.bench import BenchOptions, bench_scene, prepare_scene
+from plugin.progress import BenchProgress
+from plugin.report import print_table, result_document
+
+WIDE = "baseline:layout=cwbvh8:int_minmax=true"
+
+
+def visit_convert(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, stats=False):
+    """The first cwbvh8 node step: per-child meta decode and u32 -> f32 conversions."""
+    from drjit_kernels.backend import backend
+    from drjit_kernels.fetch import fetch4
+    from drjit_kernels.ray_box import vmax, vmin
+    t = backend()
+    UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
+    u = lambda x: dr.reinterpret_array(UInt32, x)
+    n0, n1, n2, n3, n4 = (fetch4(nodes, nodeIdx * 5 + k) for k in range(5))
+    w3 = u(n0.w)
+    scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
+    adj_idir = [scale[a] * idir[a] for a in range(3)]
+    adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
+    meta = (u(n1.z), u(n1.w))
+    qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
+    qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
+    neg = [idir[a] < 0.0 for a in range(3)]
+    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
+    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
+    i = (lambda x: dr.reinterpret_array(Int32, x)) if int_minmax else (lambda x: x)
+    lower, upper = i(tmin), i(hitT)
+    hitmask = dr.zeros(UInt32, dr.width(nodeIdx))
+    for c in range(8):
+        h, shift = c // 4, 8 * (c % 4)
+        plane = lambda w, a: dr.fma(Float((w[a][h] >> shift) & 0xFF), adj_idir[a], adj_orig[a])
+        entry = vmax(vmax(i(plane(near, 0)), i(plane(near, 1))), vmax(i(plane(near, 2)), lower))
+        exit_ = vmin(vmin(i(plane(far, 0)), i(plane(far, 1))), vmin(i(plane(far, 2)), upper))
+        m = (meta[h] >> shift) & 0xFF
+        inner = (m & 0x18) == 0x18
+        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+        hitmask |= dr.select(entry <= exit_, (m >> 5) << bitIndex, 0)
+    return (u(n1.x), (hitmask & 0xFF000000) | (w3 >> 24), u(n1.y), hitmask & 0x00FFFFFF,
+            dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None)
+
+
+#: (name, config spec, kernel patch, binary-tree build options)
+VARIANTS = [
+    ("bvh2 auto", "baseline:loop=if_if:int_minmax=true", None, None),
+    ("cwbvh8 convert", WIDE, visit_convert, None),
+    ("cwbvh8", WIDE, None, None),
+    ("cwbvh8 if_if", WIDE + ":loop=if_if", None, None),
+    ("cwbvh8 persistent", WIDE + ":persistent=true", None, None),
+    ("cwbvh8 leaf1", WIDE, None, {"max_leaf_size": 1}),
+]
+
+
+def kernel_ptx(setup, spec, ray_type):
+    from drjit_kernels.config import parse_config_spec
+    from drjit_kernels.trace import launch, prepare_rays
+    cfg = parse_config_spec(spec)
+    p = prepare_rays(setup.sets[ray_type][0])
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        dr.kernel_history()
+        launch(setup.accel_for(cfg), p, cfg, ray_type == "ao")
+        h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    ir = h[-1]["ir"]
+    return ir.getvalue() if hasattr(ir, "getvalue") else str(ir)
+
+
+def ptx_report(ptx_path: Path) -> dict:
+    ptxas = shutil.which("ptxas") or next((str(p) for p in Path("/usr/local").glob("cuda*/bin/ptxas")), None)
+    if not ptxas:
+        return {"ptxas": None}
+    cubin = ptx_path.with_suffix(".cubin")
+    r = subprocess.run([ptxas, "-arch=sm_90", "-v", "-o", str(cubin), str(ptx_path)],
+                       capture_output=True, text=True)
+    info = {"ptxas_log": (r.stdout + r.stderr)[-2000:]}
+    m = re.search(r"Used (\d+) registers", r.stderr + r.stdout)
+    info["registers"] = int(m.group(1)) if m else None
+    m = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", r.stderr + r.stdout)
+    info["spill_bytes"] = [int(m.group(1)), int(m.group(2))] if m else None
+    cuobjdump = shutil.which("cuobjdump") or (str(Path(ptxas).with_name("cuobjdump")))
+    if cubin.exists() and Path(cuobjdump).exists():
+        sass = subprocess.run([cuobjdump, "-sass", str(cubin)], capture_output=True, text=True).stdout
+        ops = collections.Counter(re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z0-9_]+)", sass))
+        info["sass_instructions"] = sum(ops.values())
+        info["sass_top"] = dict(ops.most_common(25))
+    return info
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenes", nargs="+")
+    ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--res", default=None)
+    ap.add_argument("--spp2", type=int, default=32)
+    ap.add_argument("--only", default=None, help="comma-separated variant names")
+    args = ap.parse_args(argv)
+    variant = plugin.use_variant(args.variant)
+    import drjit_kernels as dk
+    import drjit_kernels.traverse_cwbvh8 as kernel
+    from rich.console import Console
+    from scenes.search import resolve
+    out = Path(args.out)
+    (out / "ptx").mkdir(parents=True, exist_ok=True)
+    cuda = variant.startswith("cuda")
+    res = tuple(int(x) for x in args.res.split("x")) if args.res else None
+    chosen = [v for v in VARIANTS if not args.only or v[0] in args.only.split(",")]
+    console = Console(width=160)
+    rows, started = [], __import__("datetime").datetime.now(__import__("datetime").timezone.utc)
+    base_opts = dict(resolution=res, spp2=args.spp2, warmup=2 if cuda else 1, repeats=10 if cuda else 3)
+    with BenchProgress(console) as progress:
+        for ref in map(resolve, args.scenes):
+            for k, (name, spec, patch, build_options) in enumerate(chosen):
+                opts = BenchOptions(configs=(spec,), mitsuba=(k == 0), **base_opts)
+                setup = prepare_scene(ref, opts, progress)
+                saved = setup.bvh, dict(setup.accels), kernel.visit_wide_node
+                try:
+                    if build_options:
+                        setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
+                        setup.accels.clear()
+                    if patch:
+                        kernel.visit_wide_node = patch
+                    for r in bench_scene(ref, opts, progress):
+                        r["variant_name"] = name
+                        r["tree"] = setup.bvh.stats()
+                        rows.append(r)
+                    if ref.name == args.scenes[0]:
+                        ptx = out / "ptx" / f"{name.replace(' ', '_')}.ptx"
+                        ptx.write_text(kernel_ptx(setup, spec, "ao"))
+                        rows[-1]["ptx"] = ptx_report(ptx)
+                finally:
+                    setup.bvh, kernel.visit_wide_node = saved[0], saved[2]
+                    setup.accels.clear()
+                    setup.accels.update(saved[1])
+    opts = BenchOptions(configs=tuple(v[1] for v in chosen), **base_opts)
+    doc = result_document(rows, variant, opts, started)
+    doc["variants"] = [v[0] for v in chosen]
+    for r in rows:
+        r["config"] = f"{r['variant_name']} = {r['config']}"
+    print_table(console, doc)
+    for r in rows:
+        if "ptx" in r:
+            p = r["ptx"]
+            console.print(f"{r['variant_name']}: registers {p.get('registers')}, spills {p.get('spill_bytes')}, "
+                          f"SASS {p.get('sass_instructions')}, top {list((p.get('sass_top') or {}).items())[:12]}",
+                          highlight=False)
+    (out / "cwbvh8_variants.json").write_text(json.dumps(doc, indent=1))
+    console.print(f"wrote {out / 'cwbvh8_variants.json'}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
