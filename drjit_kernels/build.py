@@ -14,6 +14,7 @@ from .build_sah import build_sah
 from .build_sbvh import build_sbvh
 from .build_sweep import build_sweep
 from .bvh import BVH
+from .memory import check_build_memory
 
 BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
@@ -68,7 +69,9 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
     options, and stored after a build; a cached BVH has ``cached=True`` and
-    ``build_seconds`` equal to the time taken to find and load it.
+    ``build_seconds`` equal to the time taken to find and load it. Before building
+    (not on a cache hit) the host memory the builder needs is estimated: when it exceeds
+    what is available, memory.InsufficientMemoryError (a MemoryError) says so.
     """
     t0 = perf_counter()
     if builder not in BUILDERS:
@@ -83,6 +86,7 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
             if progress is not None:
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
             return bvh
+    check_build_memory(faces.shape[0], builder)
     bvh = BUILDERS[builder](vertices, faces, progress=progress, **options)
     if key is not None:
         try:

@@ -4,7 +4,10 @@ Files live in ``$TRAVLAB_CACHE`` or ``~/.cache/travlab/bvh``. A file is written
 to a temporary name in the same directory and then renamed into place, so a
 reader never sees half a file; a file that is truncated, corrupt or does not
 match its key is reported, removed and treated as a miss, so the caller simply
-rebuilds.
+rebuilds. Processes that build the same scene at once each write their own
+temporary (a unique ``mkstemp`` name) and the last rename wins: every version is
+complete and equal, and an unusable file is only removed while it is still the one
+that was read, never a good one renamed over it meanwhile.
 """
 
 from __future__ import annotations
@@ -83,6 +86,16 @@ def store(key: str, bvh: BVH) -> Path:
     return _path(key)
 
 
+def _remove_if_same(path: Path, opened: os.stat_result) -> None:
+    """Remove ``path`` unless another process has meanwhile renamed a new file onto it."""
+    try:
+        now = os.stat(path)
+        if (now.st_ino, now.st_dev) == (opened.st_ino, opened.st_dev):
+            path.unlink()
+    except OSError:
+        pass
+
+
 def load(key: str) -> BVH | None:
     """The BVH stored under ``key``, or None if there is none or the file is unusable.
 
@@ -91,11 +104,14 @@ def load(key: str) -> BVH | None:
     ``build_seconds`` set to the load time.
     """
     path = _path(key)
-    if not path.is_file():
-        return None
     t0 = perf_counter()
     try:
-        with np.load(path, allow_pickle=False) as z:
+        fh = open(path, "rb")
+    except OSError:
+        return None
+    try:
+        opened = os.fstat(fh.fileno())
+        with np.load(fh, allow_pickle=False) as z:
             arrays = {name: z[name] for name in _ARRAYS}
             meta_text, checksum = str(z["meta"][()]), str(z["checksum"][()])
         if _checksum(arrays, meta_text) != checksum:
@@ -107,11 +123,10 @@ def load(key: str) -> BVH | None:
     except Exception as exc:
         warnings.warn(f"travlab BVH cache file {path} is unusable ({type(exc).__name__}: {exc}); "
                       f"removing it, the BVH will be rebuilt", RuntimeWarning, stacklevel=2)
-        try:
-            path.unlink(missing_ok=True)
-        except OSError:
-            pass
+        _remove_if_same(path, opened)
         return None
+    finally:
+        fh.close()
     bvh.cached = True
     bvh.build_seconds = perf_counter() - t0
     return bvh

@@ -24,7 +24,7 @@ from time import perf_counter
 
 import numpy as np
 
-from .bvh import BVH, sah_cost
+from .bvh import BVH, MAX_DEPTH, sah_cost
 
 _F32_MAX = float(np.finfo(np.float32).max)
 _REDUCEAT_MIN_SEGMENT = 16
@@ -238,7 +238,7 @@ def _empty_bvh(n_triangles: int) -> BVH:
                prim_index=np.zeros(0, np.uint32), n_triangles=n_triangles)
 
 
-def build_sah(vertices, faces, *, max_leaf_size: int = 8, bins: int = 32, max_depth: int = 64,
+def build_sah(vertices, faces, *, max_leaf_size: int = 8, bins: int = 32, max_depth: int = MAX_DEPTH,
               node_cost: float = 1.0, triangle_cost: float = 1.0, progress=None) -> BVH:
     """Build a BVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3) with binned SAH.
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from .build_sah import half_area
-from .bvh import BVH
+from .bvh import BVH, MAX_DEPTH
 from .build_sweep import _neg_areas, _running_min, build_top_down, sortable, unsortable
 
 _CHUNK_CELLS = 1 << 21
@@ -466,7 +466,7 @@ class SpatialSplits:
         return st[keep], lp[:, keep], rp[:, keep]
 
 
-def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = 64, node_cost: float = 1.0,
+def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH, node_cost: float = 1.0,
                triangle_cost: float = 1.0, alpha: float = 1e-5, spatial_bins: int = 128,
                min_spatial_bins: int = 8, slabs_per_ref: float = 3.0, max_spatial_depth: int = 48,
                unsplit: bool = True, progress=None) -> BVH:

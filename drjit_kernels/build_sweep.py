@@ -30,7 +30,7 @@ from time import perf_counter
 import numpy as np
 
 from .build_sah import _area_dtype, _empty_bvh, _segment_bounds, half_area, triangle_bounds
-from .bvh import BVH, sah_cost
+from .bvh import BVH, MAX_DEPTH, sah_cost
 
 _SHIFT = 32
 _FALLBACK_COST = 1e300
@@ -379,7 +379,7 @@ def build_top_down(name: str, vertices, faces, options: dict, progress=None, mak
     return bvh
 
 
-def build_sweep(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = 64,
+def build_sweep(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH,
                 node_cost: float = 1.0, triangle_cost: float = 1.0, progress=None) -> BVH:
     """Build a BVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3) with full-sweep SAH.
 

@@ -13,6 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+MAX_DEPTH = 63
+"""The builders' default depth limit: the deepest tree that the default 64-entry traversal
+stack holds (entry 0 is the sentinel; each inner node on a path pushes at most one)."""
+
+
 @dataclass
 class BVH:
     lo: np.ndarray          # (N, 3) float32: node box minimum

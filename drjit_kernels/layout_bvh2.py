@@ -12,7 +12,8 @@ A child >= 0 is an inner node, given as its float4 index (node * 4). A negative 
 float4 ``triAddr`` of the triangle array, ended by a terminator float4 whose x is -0.0.
 ``tri_index[slot]`` maps the first float4 of a record back to the input triangle id.
 A parallel array ``verts`` holds the raw vertices (v0, v1, v2 as float4) in the same
-slots, for the triangle tests that work on vertices (Möller–Trumbore, watertight).
+slots, for the triangle tests that work on vertices (Möller–Trumbore, watertight); a
+degenerate triangle's are NaN, so that no test hits it (woop.triangle_records).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import numpy as np
 from .backend import backend, upload
 from .bvh import BVH
 from .fetch import texture_buffer
-from .woop import TERMINATOR_BITS, woopify
+from .memory import bvh2_bytes, check_pack_memory
+from .woop import TERMINATOR_BITS, triangle_records
 
 
 @dataclass
@@ -106,10 +108,10 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
     rec = slot_start[leaves][ref_leaf] + 3 * ref_rank
     f = np.asarray(faces, np.int64)[prim]
     v = np.asarray(vertices, np.float32)
-    w = woopify(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+    w, raw = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     for k in range(3):
         tris[rec + k] = w[:, k]
-        verts[rec + k, :3] = v[f[:, k]] + np.float32(0.0)   # -0.0 -> +0.0: never a terminator
+        verts[rec + k] = raw[:, k]
     tri_index[rec] = prim.astype(np.uint32)
 
     def code(c):
@@ -138,11 +140,15 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
     """Upload ``bvh`` in the bvh2 layout to the active backend.
 
     Raises ValueError when the tree is deeper than a ``stack_size`` stack can hold
-    (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry).
+    (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry),
+    and memory.InsufficientMemoryError when the host or device memory the pack needs is
+    not available.
     """
     if bvh.depth > stack_size - 1:
         raise ValueError(f"the BVH has depth {bvh.depth}, too deep for a traversal stack of "
                          f"{stack_size} entries (needs stack_size >= {bvh.depth + 1})")
+    check_pack_memory(*bvh2_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
+                      f"references in the bvh2 layout")
     nodes, tris, verts, tri_index = pack_arrays(bvh, vertices, faces)
     t = backend()
     return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),

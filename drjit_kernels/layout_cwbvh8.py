@@ -22,7 +22,8 @@ a ray whose direction has the signs of ``s`` (bit 2: x < 0, bit 1: y, bit 0: z) 
 first, so visiting slots in the order ``s ^ octant`` is close to front to back.
 
 Triangles are Woop records (3 float4, as bvh2, no terminators) and raw vertex records in
-parallel arrays; ``tri_index`` maps a triangle to the input id.
+parallel arrays (NaN for degenerate triangles, as bvh2's: woop.triangle_records);
+``tri_index`` maps a triangle to the input id.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ from .backend import backend, upload
 from .bvh import BVH
 from .collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from .fetch import texture_buffer
-from .woop import woopify
+from .memory import check_pack_memory, cwbvh8_bytes
+from .woop import triangle_records
 
 WIDTH = 8
 MAX_LEAF = 3
@@ -228,9 +230,7 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray):
     tris = np.zeros((max(T, 1), 3, 4), np.float32)
     verts = np.zeros((max(T, 1), 3, 4), np.float32)
     if T:
-        tris[:T] = woopify(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
-        for k in range(3):
-            verts[:T, k, :3] = v[f[:, k]] + np.float32(0.0)
+        tris[:T], verts[:T] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
 
 
@@ -239,8 +239,11 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
     """Collapse ``bvh`` to 8 wide (SAH-optimal, Ylitie et al. Sec. 3.1) and upload it.
 
     Raises ValueError when the wide tree is deeper than a ``stack_size`` stack can hold
-    (each wide level pushes at most one node group).
+    (each wide level pushes at most one node group), and memory.InsufficientMemoryError
+    when the memory the pack needs is not available.
     """
+    check_pack_memory(*cwbvh8_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
+                      f"references in the cwbvh8 layout")
     if wide is None:
         wide = collapse_to_wide(bvh, width=WIDTH, max_leaf=MAX_LEAF, vertices=vertices, faces=faces)
     if wide.depth > stack_size - 1:

@@ -10,6 +10,15 @@ negative floats; every span is finally maxed with tmin >= +0 or minned with hitT
 so a wrong negative intermediate never changes the decision. That needs tmin to be +0,
 not -0.0 (INT_MIN as an int), and no -0.0 slab distances: the kernel clamps tmin to +0,
 and origins and stored bounds carry no -0.0, which rules them out.
+
+Conservative mode (the watertight test's traversal, Woop et al. 2013 Sec. 5 after Ize
+2013): slab distances are ``(bound - o) * idir``, each within 3 roundings of its exact
+value relative to itself, and the far end of every span is widened by CONSERVATIVE
+(>= 1 + 2 gamma_3, with room for CUDA's approximate reciprocal), so a box the ray only
+touches, e.g. at the corner where it crosses a shared vertex, is never culled by rounding.
+A slab distance of -0.0 (bound == o exactly, idir < 0) can then reach the integer min/max;
+as INT_MIN it is ignored as a near end (tmin >= +0 wins) and as a far end it can only
+keep a box or drop one the ray touches at t = 0, where no hit counts (t > tmin).
 """
 
 from __future__ import annotations
@@ -20,6 +29,8 @@ from .backend import backend
 
 #: |d| below this is replaced by copysign(2^-80, d): a power of two, so idir stays exact.
 DIR_EPSILON = 2.0 ** -80
+#: far-end widening of conservative spans: 1 + 2^-20 >= 1 + 2 gamma_3 (2^-24 units) with margin.
+CONSERVATIVE = 1.0 + 2.0 ** -20
 
 
 def inverse_direction(d):
@@ -60,15 +71,22 @@ def _spans_int(lo0, hi0, lo1, hi1, tmin, hitT):
     return tuple(f(s) for s in _spans(lo0, hi0, lo1, hi1, tmin, hitT))
 
 
-def intersect_children(n0, n1, n2, idir, ood, tmin, hitT, int_minmax: bool):
+def intersect_children(n0, n1, n2, idir, ood, tmin, hitT, int_minmax: bool, o=None):
     """Spans (c0min, c0max, c1min, c1max) of a node's two child boxes.
 
-    ``n0, n1, n2`` are the node's first three float4 (Array4f) in the bvh2 layout.
+    ``n0, n1, n2`` are the node's first three float4 (Array4f) in the bvh2 layout. Given
+    the ray origin ``o``, the spans are conservative (see the module docstring).
     """
-    lo0 = (dr.fma(n0.x, idir.x, -ood.x), dr.fma(n0.z, idir.y, -ood.y), dr.fma(n2.x, idir.z, -ood.z))
-    hi0 = (dr.fma(n0.y, idir.x, -ood.x), dr.fma(n0.w, idir.y, -ood.y), dr.fma(n2.y, idir.z, -ood.z))
-    lo1 = (dr.fma(n1.x, idir.x, -ood.x), dr.fma(n1.z, idir.y, -ood.y), dr.fma(n2.z, idir.z, -ood.z))
-    hi1 = (dr.fma(n1.y, idir.x, -ood.x), dr.fma(n1.w, idir.y, -ood.y), dr.fma(n2.w, idir.z, -ood.z))
-    if int_minmax:
-        return _spans_int(lo0, hi0, lo1, hi1, tmin, hitT)
-    return _spans(lo0, hi0, lo1, hi1, tmin, hitT)
+    if o is None:
+        slab = lambda b, a: dr.fma(b, idir[a], -ood[a])
+    else:
+        slab = lambda b, a: (b - o[a]) * idir[a]
+    lo0 = (slab(n0.x, 0), slab(n0.z, 1), slab(n2.x, 2))
+    hi0 = (slab(n0.y, 0), slab(n0.w, 1), slab(n2.y, 2))
+    lo1 = (slab(n1.x, 0), slab(n1.z, 1), slab(n2.z, 2))
+    hi1 = (slab(n1.y, 0), slab(n1.w, 1), slab(n2.w, 2))
+    spans = (_spans_int if int_minmax else _spans)(lo0, hi0, lo1, hi1, tmin, hitT)
+    if o is None:
+        return spans
+    c0min, c0max, c1min, c1max = spans
+    return c0min, c0max * CONSERVATIVE, c1min, c1max * CONSERVATIVE

@@ -8,6 +8,7 @@ from .backend import backend
 from .config import TraversalConfig, parse_config_spec
 from .layout_bvh2 import Bvh2
 from .layout_cwbvh8 import Cwbvh8
+from .memory import check_trace_memory
 from .persistent import persistent_lanes
 from .rays import Hits, Rays
 from .traverse_cwbvh8 import trace_cwbvh8
@@ -81,6 +82,7 @@ def trace(accel, rays: Rays, config: TraversalConfig | str = "baseline",
     """
     cfg = config if isinstance(config, TraversalConfig) else parse_config_spec(config)
     check_accel(accel, cfg)
+    check_trace_memory(len(rays), stats=stats)
     prepared = prepare_rays(rays)
     hitT, hitAddr, counters = launch(accel, prepared, cfg, any_hit, stats)
     hits = finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr)

@@ -10,16 +10,17 @@ from .fetch import fetch4
 from .ray_box import intersect_children
 
 
-def visit_node(nodes, nodeAddr, idir, ood, tmin, hitT, int_minmax: bool, active=True):
+def visit_node(nodes, nodeAddr, idir, ood, tmin, hitT, int_minmax: bool, active=True, o=None):
     """(near, far, both, neither): the child to go to next, the one to push when both are
-    hit, and which of the two cases holds."""
+    hit, and which of the two cases holds. Given the ray origin ``o`` the box test is
+    conservative (ray_box)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
     n0 = fetch4(nodes, addr, active)
     n1 = fetch4(nodes, addr + 1, active)
     n2 = fetch4(nodes, addr + 2, active)
     n3 = fetch4(nodes, addr + 3, active)
-    c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, idir, ood, tmin, hitT, int_minmax)
+    c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, idir, ood, tmin, hitT, int_minmax, o)
     traverseChild0 = c0max >= c0min
     traverseChild1 = c1max >= c1min
     child0 = dr.reinterpret_array(Int32, n3.x)

@@ -46,11 +46,13 @@ def highest_bit(bits):
 
 def next_triangle(triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d, tmin, hitT,
                   hitAddr, setup, any_hit: bool):
-    """Test the triangle of the highest bit of the triangle group; returns the updated
-    (triBits, nodeBits, stackPtr, hitT, hitAddr). An any-hit ray ends at its first hit."""
+    """Test the triangle of the lowest bit of the triangle group (so that, as in bvh2's
+    leaves, of two triangles at exactly the same distance the first in leaf order wins);
+    returns the updated (triBits, nodeBits, stackPtr, hitT, hitAddr). An any-hit ray ends
+    at its first hit."""
     UInt32, Int32 = backend().UInt32, backend().Int32
-    bit = UInt32(highest_bit(triBits))
-    triBits = triBits & ~(UInt32(1) << bit)
+    bit = UInt32(dr.tzcnt(triBits))
+    triBits = triBits & (triBits - 1)
     triAddr = 3 * (triBase + bit)
     hit, tt = intersect_record(triangle_test, buf, triAddr, None, o, d, tmin, hitT, setup)
     hitT = dr.select(hit, tt, hitT)
@@ -83,6 +85,7 @@ def trace_cwbvh8(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stac
     nodeBase, nodeBits, triBase, triBits, stackPtr, busy = start_wide(valid, L)
     octinv = ray_octant_inverse(idir)
     buf = tris if triangle_test == "woop" else verts
+    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
     nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
     outputs = output_buffers(n, persistent, stats)
 
@@ -110,7 +113,8 @@ def trace_cwbvh8(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stac
                 stackBits[stackPtr] = nodeBits
                 stackPtr += 1
             nodeBase, nodeBits, triBase, triBits, leafHits = visit_wide_node(
-                nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, stats)
+                nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, stats,
+                o if conservative else None)
             if stats:
                 nInner += 1
                 nLeaves += leafHits

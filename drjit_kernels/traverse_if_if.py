@@ -39,6 +39,7 @@ def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack
     triAddr = dr.zeros(Int32, L)
     nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
     outputs = output_buffers(n, persistent, stats)
+    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
 
     while alive:
         if persistent:
@@ -51,7 +52,7 @@ def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack
         step = (curLeaf >= 0) & (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL)
         if step:
             near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
-                                                  int_minmax)
+                                                  int_minmax, o=o if conservative else None)
             if neither:
                 nodeAddr = stack[stackPtr]
                 stackPtr -= 1

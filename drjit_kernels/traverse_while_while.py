@@ -55,6 +55,7 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
     triAddr = dr.zeros(Int32, L)
     nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
     outputs = output_buffers(n, persistent, stats)
+    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
 
     while alive:
         if persistent:
@@ -67,7 +68,7 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
             near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
-                                                  int_minmax)
+                                                  int_minmax, o=o if conservative else None)
             if neither:
                 nodeAddr = stack[stackPtr]
                 stackPtr -= 1

@@ -15,7 +15,7 @@ import drjit as dr
 from .backend import backend
 from .fetch import fetch4
 from .layout_cwbvh8 import WIDTH
-from .ray_box import vmax, vmin
+from .ray_box import CONSERVATIVE, vmax, vmin
 
 
 def ray_octant_inverse(idir):
@@ -44,10 +44,15 @@ def quantised_planes(word):
 
 
 def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
-                    stats: bool = False):
+                    stats: bool = False, o=None):
     """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
     ``nodeIdx`` (UInt32) as a node group and a triangle group; ``leafHits`` counts the
-    leaf children hit (with ``stats``, else None)."""
+    leaf children hit (with ``stats``, else None).
+
+    Given the ray origin ``o`` the box test is conservative, as ray_box's for the
+    watertight test: each child plane ``p + q * scale`` is formed in float32 (it still
+    encloses the real box, rounding being monotonic), its slab distance is
+    ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
     u = lambda x: dr.reinterpret_array(UInt32, x)
@@ -91,9 +96,17 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     leafHits = dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None
     for c in range(WIDTH):
         h, j = c // 4, c % 4
-        a_idir = [adj_idir_hi[a] if j == 1 else adj_idir[a] for a in range(3)]
-        tnear = [i(dr.fma(near[a][h][j], a_idir[a], adj_orig[a])) for a in range(3)]
-        tfar = [i(dr.fma(far[a][h][j], a_idir[a], adj_orig[a])) for a in range(3)]
+        if o is None:
+            a_idir = [adj_idir_hi[a] if j == 1 else adj_idir[a] for a in range(3)]
+            slab = lambda q, a: dr.fma(q, a_idir[a], adj_orig[a])
+        else:
+            a_scale = [scale[a] * (1.0 / 256.0) if j == 1 else scale[a] for a in range(3)]
+            slab = lambda q, a: (dr.fma(q, a_scale[a], n0[a]) - o[a]) * idir[a]
+        tnear = [i(slab(near[a][h][j], a)) for a in range(3)]
+        tfar = [slab(far[a][h][j], a) for a in range(3)]
+        if o is not None:
+            tfar = [x * CONSERVATIVE for x in tfar]
+        tfar = [i(x) for x in tfar]
         entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
         exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
         hit = entry <= exit_

@@ -14,12 +14,15 @@ import numpy as np
 TERMINATOR_BITS = 0x80000000
 
 
-def woopify(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
-    """(M, 3, 4) float32 Woop rows of M triangles, computed in float64.
+def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
+    """(woop, verts): the (M, 3, 4) float32 Woop rows of M triangles, computed in float64,
+    and their raw vertex records (v0, v1, v2 as xyz, w = 0).
 
-    A degenerate triangle (singular transform) gets w0 = (0, 0, 0, 1): its plane distance
-    is then +-inf for every ray, so it is never hit. A w0.x of -0.0 is stored as +0.0 so
-    that it cannot be mistaken for the leaf terminator.
+    A degenerate triangle (a singular transform, or one whose rows do not fit float32) gets
+    Woop rows w0 = (0, 0, 0, 1): its plane distance is then +-inf for every ray, so it is
+    never hit; its vertex record is NaN, so that the tests on vertices (Möller–Trumbore,
+    watertight) never hit it either, where rounding would otherwise give a sliver. -0.0 is
+    stored as +0.0 so that it cannot be mistaken for the leaf terminator.
     """
     v0, v1, v2 = (np.asarray(a, np.float64) for a in (v0, v1, v2))
     e0, e1 = v0 - v2, v1 - v2
@@ -35,8 +38,18 @@ def woopify(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
     rows[:, 0, :3], rows[:, 0, 3] = minv[:, 2], -w[:, 2]
     rows[:, 1, :3], rows[:, 1, 3] = minv[:, 0], w[:, 0]
     rows[:, 2, :3], rows[:, 2, 3] = minv[:, 1], w[:, 1]
+    ok &= (np.abs(rows) <= np.finfo(np.float32).max).all(axis=(1, 2))
     rows[~ok] = 0.0
     rows[~ok, 0, 3] = 1.0
-    out = rows.astype(np.float32)
-    out[..., 0] += np.float32(0.0)                   # -0.0 -> +0.0
-    return out
+    woop = rows.astype(np.float32)
+    woop[..., 0] += np.float32(0.0)                  # -0.0 -> +0.0
+    verts = np.zeros((len(v0), 3, 4), np.float32)
+    for k, v in enumerate((v0, v1, v2)):
+        verts[:, k, :3] = v.astype(np.float32) + np.float32(0.0)
+    verts[~ok, :, :3] = np.nan
+    return woop, verts
+
+
+def woopify(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
+    """(M, 3, 4) float32 Woop rows of M triangles (triangle_records' first half)."""
+    return triangle_records(v0, v1, v2)[0]

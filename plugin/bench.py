@@ -16,6 +16,7 @@ import numpy as np
 
 import drjit_kernels as dk
 from drjit_kernels.config import parse_config_spec
+from drjit_kernels.memory import check_trace_memory
 from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
                                           sorted_batches)
 from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
@@ -172,27 +173,34 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
     ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * diag
     setup = SceneSetup(scene, soup, bvh, build_seconds, scene_box, ao_radius, {})
 
+    width, height = opts.resolution or scene.sensors()[0].film().crop_size()
+    check_trace_memory(width * height)
     prim, pixels = primary_rays(scene, opts.resolution)
     base = dk.TraversalConfig()
     prim_hits = dk.trace(setup.accel_for(base), prim, base).numpy()
     setup.sets["primary"] = [prim]
     if {"ao", "diffuse"} & set(opts.ray_types):
         progress.stage(f"{ref.name}: generating secondary rays")
+        n_secondary = int(prim_hits["hit"].sum()) * opts.spp2
+        n_types = len({"ao", "diffuse"} & set(opts.ray_types))
+        check_trace_memory(min(opts.batch_size, n_secondary), stats=opts.stats,
+                           extra_bytes=32 * n_secondary * n_types)
         setup.sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
     _setups[key] = setup
     return setup
 
 
-def bench_scene(ref, opts: BenchOptions, progress=None) -> list[dict]:
+def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]:
     """Benchmark rows (DESIGN.md's JSON schema) of one resolved scene for every ray type
-    and configuration of ``opts``."""
+    and configuration of ``opts``, appended to ``rows`` (a new list by default) as each is
+    measured, so that an interrupted run keeps the ones done."""
     progress = progress or _NullProgress()
     configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
     setup = prepare_scene(ref, opts, progress)
     scene, soup, bvh, sets = setup.scene, setup.soup, setup.bvh, setup.sets
     accel_for, ao_radius, build_seconds = setup.accel_for, setup.ao_radius, setup.build_seconds
 
-    rows = []
+    rows = [] if rows is None else rows
     common = {"scene": ref.name, "triangles": soup.n_triangles, "builder": opts.builder,
               "build_seconds": build_seconds,
               "bvh": bvh.stats(), "resolution": list(opts.resolution or

@@ -137,7 +137,11 @@ def cmd_bench(args, console):
     with BenchProgress(console) as progress:
         for ref, builder in ((r, b) for r in refs for b in builders):
             try:
-                rows.extend(bench_scene(ref, dataclasses.replace(opts, builder=builder), progress))
+                bench_scene(ref, dataclasses.replace(opts, builder=builder), progress, rows)
+                if args.json:      # after each scene: a kill later keeps what is done
+                    from plugin.atomic_file import write_json
+                    write_json(args.json, {**result_document(rows, variant, opts, started),
+                                           "failed_scenes": failed, "partial": True})
             except KeyboardInterrupt:
                 interrupted = True
                 break
@@ -209,7 +213,7 @@ def main(argv=None) -> int:
             from plugin import render_cli
             return render_cli.run(args, console)
         return cmd_bench(args, console)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MemoryError) as e:
         console.print(f"[bold red]travlab: error:[/] {e}", highlight=False)
         return 2
     except KeyboardInterrupt:

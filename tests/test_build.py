@@ -140,7 +140,7 @@ def test_random_soup_is_valid(n):
     bvh = build_sah(v, f)
     check_tree(bvh, v, f)
     assert bvh.builder == "sah" and not bvh.cached and bvh.build_seconds > 0
-    assert bvh.options == dict(max_leaf_size=8, bins=32, max_depth=64, node_cost=1.0, triangle_cost=1.0)
+    assert bvh.options == dict(max_leaf_size=8, bins=32, max_depth=63, node_cost=1.0, triangle_cost=1.0)
 
 
 def test_shared_vertex_mesh_is_valid():

@@ -225,7 +225,7 @@ def test_options_are_complete_and_cached(tmp_path, monkeypatch):
         assert again.cached and np.array_equal(again.prim_index, first.prim_index)
         assert again.options == first.options and again.sah_cost == first.sah_cost
     sbvh = resolve_options("sbvh", {})
-    assert sbvh["alpha"] == 1e-5 and sbvh["spatial_bins"] == 128 and sbvh["max_depth"] == 64
+    assert sbvh["alpha"] == 1e-5 and sbvh["spatial_bins"] == 128 and sbvh["max_depth"] == 63
     assert len(list(tmp_path.glob("*.npz"))) == 2
     with pytest.raises(TypeError, match="unknown option"):
         dk.build(v, f, builder="sweep", bins=16)

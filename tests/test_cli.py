@@ -1,5 +1,6 @@
 """The command line: the main job end to end on a small built-in scene, and bad options."""
 
+import dataclasses
 import json
 
 import pytest
@@ -116,15 +117,39 @@ def test_interrupted_benchmark_keeps_completed_results(tmp_path, monkeypatch):
     import plugin.bench as pb
     real, calls = pb.bench_scene, []
 
-    def interrupt_second(ref, opts, progress=None):
+    def interrupt_second(ref, opts, progress=None, rows=None):
+        """Ctrl-C in the second scene, after its primary-ray row."""
         calls.append(ref.name)
         if len(calls) == 2:
+            real(ref, dataclasses.replace(opts, ray_types=("primary",)), progress, rows)
             raise KeyboardInterrupt
-        return real(ref, opts, progress)
+        return real(ref, opts, progress, rows)
     monkeypatch.setattr(pb, "bench_scene", interrupt_second)
     out = tmp_path / "r.json"
     rc = main(["bench", "hall:30k", "hall:40k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
-               "--rays", "primary", "--json", str(out)])
+               "--rays", "primary,ao", "--json", str(out)])
     assert rc == 130
     doc = json.loads(out.read_text())
-    assert doc["interrupted"] is True and [r["scene"] for r in doc["runs"]] == ["hall:30000"]
+    assert doc["interrupted"] is True
+    assert [(r["scene"], r["ray_type"]) for r in doc["runs"]] == [
+        ("hall:30000", "primary"), ("hall:30000", "ao"), ("hall:40000", "primary")]
+
+
+def test_results_are_on_disk_after_each_scene(tmp_path, monkeypatch):
+    """A run killed in its second scene (here: SystemExit, which nothing catches) has the
+    first scene's rows in the JSON file already, marked partial."""
+    import plugin.bench as pb
+    real, calls = pb.bench_scene, []
+
+    def die_second(ref, opts, progress=None, rows=None):
+        calls.append(ref.name)
+        if len(calls) == 2:
+            raise SystemExit(9)
+        return real(ref, opts, progress, rows)
+    monkeypatch.setattr(pb, "bench_scene", die_second)
+    out = tmp_path / "r.json"
+    with pytest.raises(SystemExit):
+        main(["bench", "hall:30k", "hall:40k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+              "--rays", "primary", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["partial"] is True and [r["scene"] for r in doc["runs"]] == ["hall:30000"]

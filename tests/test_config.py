@@ -15,7 +15,7 @@ from drjit_kernels.config import CHOICES, FIELDS, PRESETS, parse_config_spec
     ("node_fetch", "ldg", "gather, texture"),
     ("triangle_fetch", "tex", "gather, texture"),
     ("triangle_test", "plucker", "woop, moller_trumbore, watertight"),
-    ("layout", "cwbvh8", "bvh2"),
+    ("layout", "bvh4", "bvh2, cwbvh8"),
     ("stack_size", 1, "2 to 1024"),
     ("stack_size", 64.0, "2 to 1024"),
     ("fetch_threshold", 0.0, "0 < x <= 1"),

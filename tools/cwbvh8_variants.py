@@ -62,14 +62,18 @@ def visit_convert(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, sta
             dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None)
 
 
-#: (name, config spec, kernel patch, binary-tree build options)
+AUTO2 = "baseline:loop=if_if:int_minmax=true"
+#: (name, config spec, kernel patch, binary-tree build options, collapse options)
 VARIANTS = [
-    ("bvh2 auto", "baseline:loop=if_if:int_minmax=true", None, None),
-    ("cwbvh8 convert", WIDE, visit_convert, None),
-    ("cwbvh8", WIDE, None, None),
-    ("cwbvh8 if_if", WIDE + ":loop=if_if", None, None),
-    ("cwbvh8 persistent", WIDE + ":persistent=true", None, None),
-    ("cwbvh8 leaf1", WIDE, None, {"max_leaf_size": 1}),
+    ("bvh2 auto", AUTO2, None, None, None),
+    ("cwbvh8 convert", WIDE, visit_convert, None, None),
+    ("cwbvh8", WIDE, None, None, None),
+    ("cwbvh8 if_if", WIDE + ":loop=if_if", None, None, None),
+    ("cwbvh8 persistent", WIDE + ":persistent=true", None, None, None),
+    ("cwbvh8 leaf1", WIDE, None, {"max_leaf_size": 1}, None),
+    ("cwbvh8 prim0.3", WIDE, None, None, {"prim_cost": 0.3}),
+    ("bvh2 auto sbvh", AUTO2, None, {"builder": "sbvh"}, None),
+    ("cwbvh8 sbvh", WIDE, None, {"builder": "sbvh"}, None),
 ]
 
 
@@ -131,7 +135,7 @@ def main(argv=None):
     base_opts = dict(resolution=res, spp2=args.spp2, warmup=2 if cuda else 1, repeats=10 if cuda else 3)
     with BenchProgress(console) as progress:
         for ref in map(resolve, args.scenes):
-            for k, (name, spec, patch, build_options) in enumerate(chosen):
+            for k, (name, spec, patch, build_options, collapse_options) in enumerate(chosen):
                 opts = BenchOptions(configs=(spec,), mitsuba=(k == 0), **base_opts)
                 setup = prepare_scene(ref, opts, progress)
                 saved = setup.bvh, dict(setup.accels), kernel.visit_wide_node
@@ -139,11 +143,20 @@ def main(argv=None):
                     if build_options:
                         setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
                         setup.accels.clear()
+                    if collapse_options:
+                        from drjit_kernels.collapse_wide import collapse_to_wide
+                        from drjit_kernels.layout_cwbvh8 import pack_cwbvh8
+                        soup = setup.soup
+                        wide = collapse_to_wide(setup.bvh, vertices=soup.vertices, faces=soup.faces,
+                                                **collapse_options)
+                        setup.accels[("cwbvh8", 64)] = pack_cwbvh8(setup.bvh, soup.vertices,
+                                                                   soup.faces, wide=wide)
                     if patch:
                         kernel.visit_wide_node = patch
                     for r in bench_scene(ref, opts, progress):
                         r["variant_name"] = name
                         r["tree"] = setup.bvh.stats()
+                        r["collapse_options"] = collapse_options
                         rows.append(r)
                     if ref.name == args.scenes[0]:
                         ptx = out / "ptx" / f"{name.replace(' ', '_')}.ptx"
