@@ -68,8 +68,8 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
 
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
-    options, and stored after a build; a cached BVH has ``cached=True`` and
-    ``build_seconds`` equal to the time taken to find and load it. Before building
+    options, and stored after a build; a cached BVH has ``cached=True``, the original
+    build's ``build_seconds`` and ``load_seconds``, the time taken to find and load it. Before building
     (not on a cache hit) the host memory the builder needs is estimated: when it exceeds
     what is available, memory.InsufficientMemoryError (a MemoryError) says so.
     """
@@ -82,7 +82,7 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
     if key is not None:
         bvh = build_cache.load(key)
         if bvh is not None:
-            bvh.build_seconds = perf_counter() - t0
+            bvh.load_seconds = perf_counter() - t0
             if progress is not None:
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
             return bvh

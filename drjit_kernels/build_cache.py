@@ -101,7 +101,7 @@ def load(key: str) -> BVH | None:
 
     An unusable file (truncated, corrupt, checksum or key mismatch) gives a
     warning naming it and is removed. A loaded BVH has ``cached=True`` and
-    ``build_seconds`` set to the load time.
+    ``load_seconds`` set to the load time (``build_seconds`` stays the original build's).
     """
     path = _path(key)
     t0 = perf_counter()
@@ -128,5 +128,5 @@ def load(key: str) -> BVH | None:
     finally:
         fh.close()
     bvh.cached = True
-    bvh.build_seconds = perf_counter() - t0
+    bvh.load_seconds = perf_counter() - t0
     return bvh

@@ -32,7 +32,8 @@ class BVH:
     options: dict = field(default_factory=dict)
     sah_cost: float = 0.0
     depth: int = 0          # levels below the root (a lone root leaf has depth 0)
-    build_seconds: float = 0.0
+    build_seconds: float = 0.0   # the build's own time, kept in the cache entry
+    load_seconds: float = 0.0    # time to find and load it from the disk cache (0 if built)
     cached: bool = False
     excluded: int = 0       # input triangles left out (non-finite vertices)
     vertices: np.ndarray | None = field(default=None, repr=False)  # the input, for pack()
@@ -66,6 +67,7 @@ class BVH:
             "sah_cost": float(self.sah_cost),
             "depth": int(self.depth),
             "build_seconds": float(self.build_seconds),
+            "load_seconds": float(self.load_seconds),
             "cached": bool(self.cached),
             "excluded_triangles": int(self.excluded),
         }

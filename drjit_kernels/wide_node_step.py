@@ -28,31 +28,19 @@ def ray_octant_inverse(idir):
     return 7 - octant
 
 
-#: float bits of 2^23: OR-ing a byte into its low mantissa bits gives 2^23 + byte, exactly.
-MAGIC_BITS = 0x4B000000
-MAGIC = 8388608.0
-
-
-def quantised_planes(word):
-    """The four bytes of ``word`` as exact floats, each with the factor its position
-    leaves in it: byte 0 and byte 1 are masked in place (byte 1 reads as 256 x its value,
-    which the caller folds into its scale), bytes 2 and 3 are shifted down first. This
-    avoids int-to-float conversions, which run at a fraction of the ALU rate on GPUs."""
-    t = backend()
-    f = lambda bits: dr.reinterpret_array(t.Float, bits | MAGIC_BITS) - MAGIC
-    return (f(word & 0xFF), f(word & 0xFF00), f((word >> 16) & 0xFF), f(word >> 24))
-
-
 def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
                     stats: bool = False, o=None):
     """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
     ``nodeIdx`` (UInt32) as a node group and a triangle group; ``leafHits`` counts the
     leaf children hit (with ``stats``, else None).
 
-    Given the ray origin ``o`` the box test is conservative, as ray_box's for the
-    watertight test: each child plane ``p + q * scale`` is formed in float32 (it still
-    encloses the real box, rounding being monotonic), its slab distance is
-    ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
+    Each quantised plane is ``byte * scale * idir + (p - o) * idir``, one int-to-float
+    conversion and one FMA (on the H100, ptxas turns the byte extraction and conversion
+    into fewer instructions than a magic-number float trick needs: results/cuda/
+    cwbvh8_variants.json, "convert" is this form). Given the ray origin ``o`` the box test
+    is conservative, as ray_box's for the watertight test: each plane ``p + q * scale`` is
+    formed in float32 (it still encloses the real box, rounding being monotonic), its slab
+    distance is ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
     u = lambda x: dr.reinterpret_array(UInt32, x)
@@ -62,7 +50,6 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     w3 = u(n0.w)
     scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
     adj_idir = [scale[a] * idir[a] for a in range(3)]
-    adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256
     adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
     imask = w3 >> 24
     childBase, triBase = u(n1.x), u(n1.y)
@@ -71,10 +58,12 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
     # Per axis, the near plane of a ray going negative is the box's high side.
     neg = [idir[a] < 0.0 for a in range(3)]
-    near = [[quantised_planes(dr.select(neg[a], qhi[a][h], qlo[a][h])) for h in range(2)]
-            for a in range(3)]
-    far = [[quantised_planes(dr.select(neg[a], qlo[a][h], qhi[a][h])) for h in range(2)]
-           for a in range(3)]
+    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
+    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
+    if o is None:
+        slab = lambda q, a: dr.fma(q, adj_idir[a], adj_orig[a])
+    else:
+        slab = lambda q, a: (dr.fma(q, scale[a], n0[a]) - o[a]) * idir[a]
 
     if int_minmax:
         i = lambda x: dr.reinterpret_array(Int32, x)
@@ -82,37 +71,24 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     else:
         i = lambda x: x
         lower, upper = tmin, hitT
-    # Four children at a time (SWAR): inner children get bit 24 + (slot ^ octinv), leaf
-    # children their triangles' unary mask at their offset.
-    octinv4 = octinv * 0x01010101
-    bitIndex4, childBits4 = [], []
-    for h in range(2):
-        m4 = meta[h]
-        inner4 = (m4 & (m4 << 1)) & 0x10101010
-        bitIndex4.append((m4 ^ (octinv4 & ((inner4 >> 4) * 0xFF))) & 0x1F1F1F1F)
-        childBits4.append((m4 >> 5) & 0x07070707)
-
     hitmask = dr.zeros(UInt32, dr.width(nodeIdx))
     leafHits = dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None
     for c in range(WIDTH):
-        h, j = c // 4, c % 4
-        if o is None:
-            a_idir = [adj_idir_hi[a] if j == 1 else adj_idir[a] for a in range(3)]
-            slab = lambda q, a: dr.fma(q, a_idir[a], adj_orig[a])
-        else:
-            a_scale = [scale[a] * (1.0 / 256.0) if j == 1 else scale[a] for a in range(3)]
-            slab = lambda q, a: (dr.fma(q, a_scale[a], n0[a]) - o[a]) * idir[a]
-        tnear = [i(slab(near[a][h][j], a)) for a in range(3)]
-        tfar = [slab(far[a][h][j], a) for a in range(3)]
+        h, shift = c // 4, 8 * (c % 4)
+        byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
+        tnear = [i(slab(byte(near, a), a)) for a in range(3)]
+        tfar = [slab(byte(far, a), a) for a in range(3)]
         if o is not None:
             tfar = [x * CONSERVATIVE for x in tfar]
         tfar = [i(x) for x in tfar]
         entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
         exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
         hit = entry <= exit_
-        bitIndex = (bitIndex4[h] >> (8 * j)) & 0xFF if j < 3 else bitIndex4[h] >> 24
-        childBits = (childBits4[h] >> (8 * j)) & 0xFF if j < 3 else childBits4[h] >> 24
-        hitmask |= dr.select(hit, childBits << bitIndex, 0)
+        # Inner children: bit 24 + (slot ^ octinv); leaves: their triangles' unary mask.
+        m = (meta[h] >> shift) & 0xFF
+        inner = (m & 0x18) == 0x18
+        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+        hitmask |= dr.select(hit, (m >> 5) << bitIndex, 0)
         if stats:
-            leafHits += dr.select(hit & (childBits != 0) & (bitIndex < 24), 1, 0)
+            leafHits += dr.select(hit & ~inner & (m != 0), 1, 0)
     return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits

@@ -734,7 +734,9 @@ for f in C.result_files("*/bench_*.json"):
         if runs:
             any_run = next(iter(runs.values()))
             file_rows.append({"file": f, "scene": scene, "triangles": any_run["triangles"],
-                              "build_s": any_run["build_seconds"], "cached": any_run["bvh"].get("cached"),
+                              "build_s": any_run["build_seconds"],
+                              # files before load_seconds existed hold the cache-load time there
+                              "cached": any_run["bvh"].get("cached") and "load_seconds" not in any_run["bvh"],
                               "runs": runs})
 
 rows = []

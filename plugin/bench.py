@@ -164,7 +164,7 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
                    total=soup.n_triangles)
     t0 = time.perf_counter()
     bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build)
-    build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0
+    build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0   # cached: the original build's
     if soup.n_triangles:
         scene_box = (soup.vertices.min(0).astype(np.float64), soup.vertices.max(0).astype(np.float64))
     else:

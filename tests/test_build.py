@@ -340,7 +340,8 @@ def test_build_matches_builder_and_caches(cache_dir):
     files = list(cache_dir.glob("*.npz"))
     assert len(files) == 1 and not list(cache_dir.glob(".*"))  # no temporary left behind
     second = build(v, f)
-    assert second.cached and second.build_seconds > 0
+    assert second.cached and second.load_seconds > 0 and first.load_seconds == 0
+    assert second.build_seconds == first.build_seconds > 0     # the original build's time
     direct = build_sah(v, f)
     for name in ARRAYS:
         assert np.array_equal(getattr(first, name), getattr(second, name))

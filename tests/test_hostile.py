@@ -518,11 +518,13 @@ def test_default_trees_fit_the_default_stack_and_deeper_ones_fail_at_pack(builde
 
 def test_direction_length_extremes():
     """A direction is used at any length, scaled t with it; one whose squared length
-    underflows float32 (|d| below about 4e-23) counts as zero: a miss."""
+    underflows float32 (|d| below about 4e-23) counts as zero: a miss. The longest one,
+    3e30, keeps the hit's t (3e-31) a normal float: denormal t may be flushed to zero once
+    Mitsuba has set up the backend (flush-to-zero), which is then a miss (t > tmin fails)."""
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], F32)
     f = np.array([[0, 1, 2]], np.uint32)
     accel = dk.pack(dk.build(v, f, cache=False))
-    scales = np.array([1e-30, 1e-24, 1e-22, 1e-12, 1.0, 1e12, 1e30, 3e38], F32)
+    scales = np.array([1e-30, 1e-24, 1e-22, 1e-12, 1.0, 1e12, 1e30, 3e30], F32)
     o = np.tile(np.array([0.2, 0.3, 1.0], F32), (len(scales), 1))
     d = (np.array([0.01, 0.02, -1.0], F32) * scales[:, None]).astype(F32)
     for cfg in CONFIGS:

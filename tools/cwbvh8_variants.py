@@ -3,6 +3,10 @@ rays, with bvh2's best configuration and Mitsuba as references: what each design
 buys. Also saves the PTX of each variant's AO kernel and, where ptxas is installed, its
 register count, spills and SASS instruction mix.
 
+results/cuda/cwbvh8_variants.json was made when the repository's node step was the
+magic-number decode: its "cwbvh8 convert" rows are today's ``cwbvh8`` (the conversion
+form, which won there) and its "cwbvh8" rows today's ``cwbvh8 magic``.
+
     python tools/cwbvh8_variants.py --variant cuda_ad_rgb --out DIR sibenik crytek_sponza
 """
 
@@ -20,6 +24,10 @@ from pathlib import Path
 import drjit as dr
 
 import plugin
+from drjit_kernels.backend import backend
+from drjit_kernels.fetch import fetch4
+from drjit_kernels.layout_cwbvh8 import WIDTH
+from drjit_kernels.ray_box import CONSERVATIVE, vmax, vmin
 from plugin.bench import BenchOptions, bench_scene, prepare_scene
 from plugin.progress import BenchProgress
 from plugin.report import print_table, result_document
@@ -27,47 +35,101 @@ from plugin.report import print_table, result_document
 WIDE = "baseline:layout=cwbvh8:int_minmax=true"
 
 
-def visit_convert(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, stats=False):
-    """The first cwbvh8 node step: per-child meta decode and u32 -> f32 conversions."""
-    from drjit_kernels.backend import backend
-    from drjit_kernels.fetch import fetch4
-    from drjit_kernels.ray_box import vmax, vmin
+#: float bits of 2^23: OR-ing a byte into its low mantissa bits gives 2^23 + byte, exactly.
+MAGIC_BITS = 0x4B000000
+MAGIC = 8388608.0
+
+
+def quantised_planes(word):
+    """The four bytes of ``word`` as exact floats, each with the factor its position
+    leaves in it: byte 0 and byte 1 are masked in place (byte 1 reads as 256 x its value,
+    which the caller folds into its scale), bytes 2 and 3 are shifted down first. This
+    avoids int-to-float conversions, which run at a fraction of the ALU rate on GPUs."""
+    t = backend()
+    f = lambda bits: dr.reinterpret_array(t.Float, bits | MAGIC_BITS) - MAGIC
+    return (f(word & 0xFF), f(word & 0xFF00), f((word >> 16) & 0xFF), f(word >> 24))
+
+
+def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
+                    stats: bool = False, o=None):
+    """drjit_kernels.wide_node_step.visit_wide_node as it was with the magic-number byte
+    decode and SWAR meta decode (measured slower on the H100: see the module docstring).
+
+    Given the ray origin ``o`` the box test is conservative, as ray_box's for the
+    watertight test: each child plane ``p + q * scale`` is formed in float32 (it still
+    encloses the real box, rounding being monotonic), its slab distance is
+    ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
     u = lambda x: dr.reinterpret_array(UInt32, x)
-    n0, n1, n2, n3, n4 = (fetch4(nodes, nodeIdx * 5 + k) for k in range(5))
+    addr = nodeIdx * 5
+    n0, n1, n2, n3, n4 = (fetch4(nodes, addr + k) for k in range(5))
+
     w3 = u(n0.w)
     scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
     adj_idir = [scale[a] * idir[a] for a in range(3)]
+    adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256
     adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
+    imask = w3 >> 24
+    childBase, triBase = u(n1.x), u(n1.y)
     meta = (u(n1.z), u(n1.w))
     qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
     qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
+    # Per axis, the near plane of a ray going negative is the box's high side.
     neg = [idir[a] < 0.0 for a in range(3)]
-    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
-    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
-    i = (lambda x: dr.reinterpret_array(Int32, x)) if int_minmax else (lambda x: x)
-    lower, upper = i(tmin), i(hitT)
+    near = [[quantised_planes(dr.select(neg[a], qhi[a][h], qlo[a][h])) for h in range(2)]
+            for a in range(3)]
+    far = [[quantised_planes(dr.select(neg[a], qlo[a][h], qhi[a][h])) for h in range(2)]
+           for a in range(3)]
+
+    if int_minmax:
+        i = lambda x: dr.reinterpret_array(Int32, x)
+        lower, upper = i(tmin), i(hitT)
+    else:
+        i = lambda x: x
+        lower, upper = tmin, hitT
+    # Four children at a time (SWAR): inner children get bit 24 + (slot ^ octinv), leaf
+    # children their triangles' unary mask at their offset.
+    octinv4 = octinv * 0x01010101
+    bitIndex4, childBits4 = [], []
+    for h in range(2):
+        m4 = meta[h]
+        inner4 = (m4 & (m4 << 1)) & 0x10101010
+        bitIndex4.append((m4 ^ (octinv4 & ((inner4 >> 4) * 0xFF))) & 0x1F1F1F1F)
+        childBits4.append((m4 >> 5) & 0x07070707)
+
     hitmask = dr.zeros(UInt32, dr.width(nodeIdx))
-    for c in range(8):
-        h, shift = c // 4, 8 * (c % 4)
-        plane = lambda w, a: dr.fma(Float((w[a][h] >> shift) & 0xFF), adj_idir[a], adj_orig[a])
-        entry = vmax(vmax(i(plane(near, 0)), i(plane(near, 1))), vmax(i(plane(near, 2)), lower))
-        exit_ = vmin(vmin(i(plane(far, 0)), i(plane(far, 1))), vmin(i(plane(far, 2)), upper))
-        m = (meta[h] >> shift) & 0xFF
-        inner = (m & 0x18) == 0x18
-        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
-        hitmask |= dr.select(entry <= exit_, (m >> 5) << bitIndex, 0)
-    return (u(n1.x), (hitmask & 0xFF000000) | (w3 >> 24), u(n1.y), hitmask & 0x00FFFFFF,
-            dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None)
+    leafHits = dr.zeros(UInt32, dr.width(nodeIdx)) if stats else None
+    for c in range(WIDTH):
+        h, j = c // 4, c % 4
+        if o is None:
+            a_idir = [adj_idir_hi[a] if j == 1 else adj_idir[a] for a in range(3)]
+            slab = lambda q, a: dr.fma(q, a_idir[a], adj_orig[a])
+        else:
+            a_scale = [scale[a] * (1.0 / 256.0) if j == 1 else scale[a] for a in range(3)]
+            slab = lambda q, a: (dr.fma(q, a_scale[a], n0[a]) - o[a]) * idir[a]
+        tnear = [i(slab(near[a][h][j], a)) for a in range(3)]
+        tfar = [slab(far[a][h][j], a) for a in range(3)]
+        if o is not None:
+            tfar = [x * CONSERVATIVE for x in tfar]
+        tfar = [i(x) for x in tfar]
+        entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
+        exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
+        hit = entry <= exit_
+        bitIndex = (bitIndex4[h] >> (8 * j)) & 0xFF if j < 3 else bitIndex4[h] >> 24
+        childBits = (childBits4[h] >> (8 * j)) & 0xFF if j < 3 else childBits4[h] >> 24
+        hitmask |= dr.select(hit, childBits << bitIndex, 0)
+        if stats:
+            leafHits += dr.select(hit & (childBits != 0) & (bitIndex < 24), 1, 0)
+    return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits
 
 
 AUTO2 = "baseline:loop=if_if:int_minmax=true"
 #: (name, config spec, kernel patch, binary-tree build options, collapse options)
 VARIANTS = [
     ("bvh2 auto", AUTO2, None, None, None),
-    ("cwbvh8 convert", WIDE, visit_convert, None, None),
     ("cwbvh8", WIDE, None, None, None),
+    ("cwbvh8 magic", WIDE, visit_magic, None, None),
     ("cwbvh8 if_if", WIDE + ":loop=if_if", None, None, None),
     ("cwbvh8 persistent", WIDE + ":persistent=true", None, None, None),
     ("cwbvh8 leaf1", WIDE, None, {"max_leaf_size": 1}, None),
