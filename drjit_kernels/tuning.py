@@ -16,12 +16,13 @@ from pathlib import Path
 from .backend import backend
 from .device import device_name
 
-#: ``auto`` without a tuning result, per backend. LLVM: the baseline, the fastest preset in
-#: results/llvm/bench_presets.json (speculation only adds node visits where each lane
-#: decides alone). CUDA: what ``travlab tune`` found on an H100 (results/cuda/tune.json):
-#: the if-if loop with integer min/max.
+#: ``auto`` without a tuning result, per backend. LLVM: the 8-wide layout with integer
+#: min/max, 1.3-2.1x bvh2's fastest preset in results/llvm/cwbvh8.json (fewer traversal
+#: steps, each a few packet gathers whatever its width). CUDA: what ``travlab tune`` found on
+#: an H100 (results/cuda/tune.json), still the fastest at the full protocol in
+#: results/cuda/cwbvh8_variants.json: bvh2, the if-if loop with integer min/max.
 DEFAULT_AUTO = {
-    "llvm": {},
+    "llvm": {"layout": "cwbvh8", "int_minmax": True},
     "cuda": {"loop": "if_if", "int_minmax": True},
 }
 

@@ -213,6 +213,25 @@ def test_trace_memory_check(monkeypatch):
         memory.check_trace_memory(10 ** 5, extra_bytes=100 << 20)
 
 
+def test_trace_and_cwbvh8_pack_are_checked_where_they_happen(monkeypatch):
+    v, f = soup(2000, seed=12)
+    bvh = dk.build(v, f, cache=False)
+    accel = dk.pack(bvh)
+    host, device = memory.cwbvh8_bytes(bvh)
+    monkeypatch.setenv(memory.ENV, str(host))
+    with pytest.raises(memory.InsufficientMemoryError, match=r"in the cwbvh8 layout"):
+        dk.pack(bvh, layout="cwbvh8")
+    monkeypatch.setenv(memory.ENV, str(host + device))
+    wide = dk.pack(bvh, layout="cwbvh8")
+    assert sum(wide.bytes.values()) + 16 * wide.n_slots <= device   # an upper bound
+    rays = dk.Rays.from_numpy(np.zeros((50_000, 3), np.float32), np.ones((50_000, 3), np.float32))
+    monkeypatch.setenv(memory.ENV, "1M")
+    with pytest.raises(memory.InsufficientMemoryError, match=r"tracing 50,000 rays"):
+        dk.trace(accel, rays)
+    monkeypatch.setenv(memory.ENV, "off")
+    assert len(dk.trace(accel, rays).numpy()["hit"]) == 50_000
+
+
 def _peak(fn, *args):
     tracemalloc.start()
     try:
