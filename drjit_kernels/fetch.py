@@ -53,3 +53,23 @@ def fetch4(source, index, active=True):
                                 active=active)
         return t.Array4f(r[0], r[1], r[2], r[3])
     return dr.gather(t.Array4f, source, index, active)
+
+
+class FetchSources:
+    """For a layout's buffers (attributes ``nodes``, ``tris``, ``verts``, ``_textures``): what
+    a kernel of a given TraversalConfig reads them through."""
+
+    def sources(self, cfg):
+        """(nodes, tris, verts): Float buffers, or TextureBuffers for node_fetch /
+        triangle_fetch = "texture" (made once, on demand)."""
+        def tex(name):
+            if self._textures is None:
+                self._textures = {}
+            if name not in self._textures:
+                self._textures[name] = texture_buffer(np.array(getattr(self, name)).reshape(-1, 4))
+            return self._textures[name]
+        woop = cfg.triangle_test == "woop"
+        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
+        tris = tex("tris") if cfg.triangle_fetch == "texture" and woop else self.tris
+        verts = tex("verts") if cfg.triangle_fetch == "texture" and not woop else self.verts
+        return nodes, tris, verts

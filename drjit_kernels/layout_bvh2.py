@@ -24,13 +24,13 @@ import numpy as np
 
 from .backend import backend, upload
 from .bvh import BVH
-from .fetch import texture_buffer
+from .fetch import FetchSources
 from .memory import bvh2_bytes, check_pack_memory
 from .woop import TERMINATOR_BITS, triangle_records
 
 
 @dataclass
-class Bvh2:
+class Bvh2(FetchSources):
     """Device buffers of the bvh2 layout, plus what the host needs to know about them."""
     nodes: object          # Float, 16 per node
     tris: object           # Float, 4 per float4 slot: Woop records
@@ -46,21 +46,6 @@ class Bvh2:
     layout: str = "bvh2"
     index_stride: int = 1  # float4 slots per tri_index entry
     _textures: dict = None
-
-    def sources(self, cfg):
-        """(nodes, tris, verts) as the kernel of ``cfg`` reads them: Float buffers, or
-        TextureBuffers for node_fetch / triangle_fetch = "texture" (made once, on demand)."""
-        def tex(name):
-            if self._textures is None:
-                self._textures = {}
-            if name not in self._textures:
-                buf = getattr(self, name)
-                self._textures[name] = texture_buffer(np.array(buf).reshape(-1, 4))
-            return self._textures[name]
-        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
-        tris = tex("tris") if cfg.triangle_fetch == "texture" and cfg.triangle_test == "woop" else self.tris
-        verts = tex("verts") if cfg.triangle_fetch == "texture" and cfg.triangle_test != "woop" else self.verts
-        return nodes, tris, verts
 
     @property
     def bytes(self) -> dict:

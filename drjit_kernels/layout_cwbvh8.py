@@ -35,7 +35,7 @@ import numpy as np
 from .backend import backend, upload
 from .bvh import BVH
 from .collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
-from .fetch import texture_buffer
+from .fetch import FetchSources
 from .memory import check_pack_memory, cwbvh8_bytes
 from .woop import triangle_records
 
@@ -48,7 +48,7 @@ ROOT_GROUP = 0x80000000
 
 
 @dataclass
-class Cwbvh8:
+class Cwbvh8(FetchSources):
     """Device buffers of the cwbvh8 layout, plus what the host needs to know about them."""
     nodes: object          # Float, 20 words per node
     tris: object           # Float, 12 per triangle: Woop records
@@ -65,19 +65,6 @@ class Cwbvh8:
     layout: str = "cwbvh8"
     index_stride: int = 3  # float4 slots per tri_index entry
     _textures: dict = None
-
-    def sources(self, cfg):
-        """(nodes, tris, verts) as the kernel of ``cfg`` reads them (see Bvh2.sources)."""
-        def tex(name):
-            if self._textures is None:
-                self._textures = {}
-            if name not in self._textures:
-                self._textures[name] = texture_buffer(np.array(getattr(self, name)).reshape(-1, 4))
-            return self._textures[name]
-        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
-        tris = tex("tris") if cfg.triangle_fetch == "texture" and cfg.triangle_test == "woop" else self.tris
-        verts = tex("verts") if cfg.triangle_fetch == "texture" and cfg.triangle_test != "woop" else self.verts
-        return nodes, tris, verts
 
     @property
     def bytes(self) -> dict:

@@ -10,6 +10,8 @@ bit per triangle of the hit leaf children (bits 0..23), relative to ``triBase``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import drjit as dr
 
 from .backend import backend
@@ -28,6 +30,39 @@ def ray_octant_inverse(idir):
     return 7 - octant
 
 
+class WideNode(NamedTuple):
+    """A fetched cwbvh8 node, decoded as far as every child test shares it."""
+    n0: object          # float4 0: p.xyz and the exponent/imask word
+    scale: list         # per axis 2^(e - 127)
+    adj_idir: list      # per axis scale * idir
+    adj_orig: list      # per axis (p - o) * idir, as one FMA
+    imask: object
+    childBase: object
+    triBase: object
+    meta: tuple         # two words of four meta bytes
+    near: list          # per axis two words of quantised near planes (octant-swapped)
+    far: list
+
+
+def fetch_wide_node(nodes, nodeIdx, idir, ood) -> WideNode:
+    """Fetch node ``nodeIdx``'s five float4 and decode its header; per axis, the near plane
+    of a ray going negative is the box's high side."""
+    t = backend()
+    u = lambda x: dr.reinterpret_array(t.UInt32, x)
+    n0, n1, n2, n3, n4 = (fetch4(nodes, nodeIdx * 5 + k) for k in range(5))
+    w3 = u(n0.w)
+    scale = [dr.reinterpret_array(t.Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
+    qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
+    qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
+    neg = [idir[a] < 0.0 for a in range(3)]
+    return WideNode(
+        n0, scale, [scale[a] * idir[a] for a in range(3)],
+        [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)], w3 >> 24, u(n1.x), u(n1.y),
+        (u(n1.z), u(n1.w)),
+        [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)],
+        [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)])
+
+
 def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
                     stats: bool = False, o=None):
     """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
@@ -43,23 +78,8 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     distance is ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
-    u = lambda x: dr.reinterpret_array(UInt32, x)
-    addr = nodeIdx * 5
-    n0, n1, n2, n3, n4 = (fetch4(nodes, addr + k) for k in range(5))
-
-    w3 = u(n0.w)
-    scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
-    adj_idir = [scale[a] * idir[a] for a in range(3)]
-    adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
-    imask = w3 >> 24
-    childBase, triBase = u(n1.x), u(n1.y)
-    meta = (u(n1.z), u(n1.w))
-    qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
-    qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
-    # Per axis, the near plane of a ray going negative is the box's high side.
-    neg = [idir[a] < 0.0 for a in range(3)]
-    near = [tuple(dr.select(neg[a], qhi[a][h], qlo[a][h]) for h in range(2)) for a in range(3)]
-    far = [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)]
+    n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, near, far = \
+        fetch_wide_node(nodes, nodeIdx, idir, ood)
     if o is None:
         slab = lambda q, a: dr.fma(q, adj_idir[a], adj_orig[a])
     else:

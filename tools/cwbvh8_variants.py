@@ -25,9 +25,9 @@ import drjit as dr
 
 import plugin
 from drjit_kernels.backend import backend
-from drjit_kernels.fetch import fetch4
 from drjit_kernels.layout_cwbvh8 import WIDTH
 from drjit_kernels.ray_box import CONSERVATIVE, vmax, vmin
+from drjit_kernels.wide_node_step import fetch_wide_node
 from plugin.bench import BenchOptions, bench_scene, prepare_scene
 from plugin.progress import BenchProgress
 from plugin.report import print_table, result_document
@@ -51,7 +51,7 @@ def quantised_planes(word):
 
 
 def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
-                    stats: bool = False, o=None):
+                stats: bool = False, o=None):
     """drjit_kernels.wide_node_step.visit_wide_node as it was with the magic-number byte
     decode and SWAR meta decode (measured slower on the H100: see the module docstring).
 
@@ -61,26 +61,11 @@ def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
     ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
-    u = lambda x: dr.reinterpret_array(UInt32, x)
-    addr = nodeIdx * 5
-    n0, n1, n2, n3, n4 = (fetch4(nodes, addr + k) for k in range(5))
-
-    w3 = u(n0.w)
-    scale = [dr.reinterpret_array(Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
-    adj_idir = [scale[a] * idir[a] for a in range(3)]
+    n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, nearw, farw = \
+        fetch_wide_node(nodes, nodeIdx, idir, ood)
     adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256
-    adj_orig = [dr.fma(n0[a], idir[a], -ood[a]) for a in range(3)]
-    imask = w3 >> 24
-    childBase, triBase = u(n1.x), u(n1.y)
-    meta = (u(n1.z), u(n1.w))
-    qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))
-    qhi = ((u(n3.z), u(n3.w)), (u(n4.x), u(n4.y)), (u(n4.z), u(n4.w)))
-    # Per axis, the near plane of a ray going negative is the box's high side.
-    neg = [idir[a] < 0.0 for a in range(3)]
-    near = [[quantised_planes(dr.select(neg[a], qhi[a][h], qlo[a][h])) for h in range(2)]
-            for a in range(3)]
-    far = [[quantised_planes(dr.select(neg[a], qlo[a][h], qhi[a][h])) for h in range(2)]
-           for a in range(3)]
+    near = [[quantised_planes(nearw[a][h]) for h in range(2)] for a in range(3)]
+    far = [[quantised_planes(farw[a][h]) for h in range(2)] for a in range(3)]
 
     if int_minmax:
         i = lambda x: dr.reinterpret_array(Int32, x)
