@@ -847,12 +847,143 @@ plt.show()
 """),
 ]
 
+# =============================================================================================
+LAYOUTS = [
+    md("""
+# Layouts: the paper's 2-wide nodes against the compressed 8-wide BVH
+
+Ylitie, Karras and Laine (2017) report 1.9-2.1x faster incoherent traversal than the Aila-Laine
+kernels with 8-wide nodes of 80 bytes (8-bit child boxes). travlab has both layouts (`bvh2`,
+`cwbvh8`); this notebook puts the committed measurements side by side:
+
+* speed of each layout relative to Mitsuba's intersector **from the same run**, per scene and ray type;
+* the work each layout does per ray: node visits, child-box tests (visits x width), node bytes read
+  (visits x node size) and triangle tests, from the kernels' counters;
+* the memory of each layout per triangle.
+
+Sources: `results/*/cwbvh8*.json` and `results/*/builders*.json` (each figure names its file, device
+and date). Nothing is measured here.
+"""),
+    code("""
+import matplotlib.pyplot as plt
+import numpy as np
+import _common as C
+
+files = [f for f in C.result_files() if f.name.startswith(("cwbvh8", "builders"))]
+for f in files:
+    print(f"{f.label}: {len(f.runs)} runs ({f.resolution()})")
+if not files:
+    C.note("No layout result file under results/ (cwbvh8*.json, builders*.json): run "
+           "`./travlab bench SCENE --configs baseline,baseline:layout=cwbvh8 --json results/llvm/cwbvh8.json`.")
+
+WIDTH = {"bvh2": 2, "cwbvh8": 8}
+NODE_BYTES = {"bvh2": 64, "cwbvh8": 80}
+
+def layout(run):
+    return run.get("flags", {}).get("layout", "bvh2")
+
+def name(run):
+    return run.get("variant_name") or (run["config"] + (f" ({run['builder']})" if run.get("builder") else ""))
+
+def mitsuba(f):
+    # Mitsuba's rate per (scene, ray type, builder) of the file: the same rays as the rows
+    out = {}
+    for r in f.runs:
+        if r.get("mitsuba_mrays_per_s"):
+            out.setdefault((r["scene"], r["ray_type"]), r["mitsuba_mrays_per_s"])
+    return out
+"""),
+    md("""
+## Speed relative to Mitsuba, per layout
+
+Bars: MRays/s of each configuration over Mitsuba's on the same rays (above 1: faster than
+Embree / OptiX). Blue bars are bvh2 rows, orange bars cwbvh8 rows.
+"""),
+    code("""
+for f in files:
+    mi_rate = mitsuba(f)
+    keys = list(dict.fromkeys((r["scene"], r["ray_type"]) for r in f.runs))
+    names = list(dict.fromkeys(name(r) for r in f.runs))
+    fig, ax = plt.subplots(figsize=(min(18, 6.5 + 0.3 * len(keys) * len(names)), 4.4))
+    w = 0.8 / len(names)
+    ratios = []
+    hatches = ["", "//", "..", "xx", "\\\\", "++", "--", "oo", "**"]
+    for j, n in enumerate(names):
+        vals, colors = [], []
+        for k in keys:
+            row = next((r for r in f.runs if (r["scene"], r["ray_type"]) == k and name(r) == n), None)
+            m = mi_rate.get(k)
+            vals.append(C.rate(row) / m if row and C.rate(row) and m else None)
+            colors.append("#dd8452" if row and layout(row) == "cwbvh8" else "#4c72b0")
+        ratios += vals
+        C.ratio_bars(ax, np.arange(len(keys)) + (j - (len(names) - 1) / 2) * w, vals, w * 0.95, color=colors,
+                     hatch=hatches[j % len(hatches)], edgecolor="white", label=n)
+    C.ratio_axis(ax, ratios, "MRays/s / Mitsuba's")
+    ax.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
+    ax.set_xticks(np.arange(len(keys)), [f"{s}\\n{t}" for s, t in keys], fontsize=8)
+    ax.set_title(f"{f.device} ({f.doc.get('variant')}): bvh2 (blue) and cwbvh8 (orange), {len(names)} configs per group",
+                 fontsize=10)
+    C.source_caption(fig, f.label + " - " + f.resolution())
+    plt.show()
+"""),
+    md("""
+## The work per ray behind it
+
+For each file's rows: node visits per ray, child-box tests per ray (visits x node width), node
+bytes read per ray (visits x node size) and triangle tests per ray, with MRays/s. The wide layout
+trades fewer visits and fewer bytes for more box tests: which of the two the device pays for
+decides the winner (memory on the CPU, instructions on a GPU whose L2 holds the scene).
+"""),
+    code("""
+for f in files:
+    rows = []
+    for r in f.runs:
+        st = r.get("stats") or {}
+        nodes = st.get("inner_nodes_per_ray")
+        if nodes is None:
+            continue
+        L = layout(r)
+        rows.append([r["scene"], r["ray_type"], name(r), L, C.fmt(C.rate(r), 1), C.fmt(nodes, 1),
+                     C.fmt(nodes * WIDTH[L], 0), C.fmt(nodes * NODE_BYTES[L], 0),
+                     C.fmt(st.get("triangle_tests_per_ray"), 1), C.fmt(r.get("bytes_per_triangle"), 0)])
+    if rows:
+        C.show_table(["scene", "rays", "config", "layout", "MRays/s", "nodes/ray", "box tests/ray",
+                      "node bytes/ray", "tris/ray", "bytes/tri"], rows, caption=f.label,
+                     align=["l", "l", "l", "l"] + ["r"] * 6)
+"""),
+    code("""
+for f in files:
+    pts = [(layout(r), r["ray_type"], (r.get("stats") or {}).get("inner_nodes_per_ray"), C.rate(r))
+           for r in f.runs if (r.get("stats") or {}).get("inner_nodes_per_ray")]
+    if not pts:
+        continue
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    marker = {"primary": "o", "ao": "s", "diffuse": "^"}
+    for L, rt, nodes, mr in pts:
+        c = "#dd8452" if L == "cwbvh8" else "#4c72b0"
+        axes[0].scatter(nodes * WIDTH[L], mr, color=c, marker=marker[rt])
+        axes[1].scatter(nodes * NODE_BYTES[L], mr, color=c, marker=marker[rt])
+    axes[0].set_xlabel("child-box tests per ray")
+    axes[1].set_xlabel("node bytes read per ray")
+    for ax in axes:
+        ax.set_ylabel("MRays/s")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("speed against box tests (blue bvh2, orange cwbvh8; o primary, s AO, ^ diffuse)", fontsize=9)
+    axes[1].set_title("speed against node traffic", fontsize=9)
+    fig.suptitle(f"{f.device} ({f.doc.get('variant')})", fontsize=10)
+    C.source_caption(fig, f.label)
+    plt.show()
+"""),
+]
+
+
 
 NOTEBOOKS = {
     "table1_today.ipynb": TABLE1,
     "table2_today.ipynb": TABLE2,
     "traversal_cost.ipynb": TRAVERSAL_COST,
     "scaling.ipynb": SCALING,
+    "layouts.ipynb": LAYOUTS,
 }
 
 

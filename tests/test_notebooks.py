@@ -44,7 +44,8 @@ def _execute(nb, name: str):
 
 def test_notebooks_exist():
     names = {p.name for p in NOTEBOOKS}
-    assert {"table1_today.ipynb", "table2_today.ipynb", "traversal_cost.ipynb", "scaling.ipynb"} <= names
+    assert {"table1_today.ipynb", "table2_today.ipynb", "traversal_cost.ipynb", "scaling.ipynb",
+            "layouts.ipynb"} <= names
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
