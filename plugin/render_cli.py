@@ -62,6 +62,7 @@ def add_parser(subparsers):
     r.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
     r.add_argument("--sort", action="store_true",
                    help="sort secondary rays by their 6D Morton key (the benchmark protocol)")
+    r.add_argument("--builder", default=None, help="BVH builder: sah (default), sweep, sbvh")
     r.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
     for name in FIELDS:
@@ -107,6 +108,8 @@ def integrator_dict(args, base: dict, reference: bool, stats: bool, ao_radius) -
         d["sort"] = True
     if args.skip_unsupported:
         d["skip_unsupported"] = True
+    if args.builder:
+        d["builder"] = args.builder
     if ao_radius is not None:
         d["ao_radius"] = float(ao_radius)
     for name in FIELDS:
@@ -185,7 +188,8 @@ def run(args, console) -> int:
     h, w = channels["R"].shape
     rays = facts["primary_rays"] + facts["secondary_rays"]
     doc = {"scene": ref.name, "xml": str(ref.xml_path), "variant": variant, "ray_type": ours.rays,
-           "config": ours.config_name, "flags": ours.config.flags(), "resolution": [w, h],
+           "config": ours.config_name, "flags": ours.config.flags(), "builder": ours.builder,
+           "resolution": [w, h],
            "spp": facts["spp"], "samples": ours.samples if ours.rays != "primary" else None,
            "ao_radius": facts["ao_radius"], "triangles": facts["triangles"], "rays": rays,
            "seconds": seconds, "skipped_shapes": facts["skipped_shapes"]}

@@ -277,6 +277,20 @@ def test_cli_render_errors(tmp_path, capsys):
     assert cli.main(["render", str(EXAMPLE), "--loop", "for_for", "--png", str(tmp_path / "p.png")]) == 2
     assert "loop" in capsys.readouterr().out
     assert not (tmp_path / "p.png").exists()
+    assert cli.main(["render", str(EXAMPLE), "--builder", "octree", "--png", str(tmp_path / "p.png")]) == 2
+    assert "builder" in capsys.readouterr().out
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_cli_render_with_builder_and_layout(tmp_path):
+    out = tmp_path / "r.json"
+    assert cli.main(["render", str(EXAMPLE), "--res", "24x18", "--rays", "primary", "--config", "baseline",
+                     "--builder", "sweep",
+                     "--layout", "cwbvh8", "--png", str(tmp_path / "p.png"), "--json", str(out)]) == 0
+    import json
+    doc = json.loads(out.read_text())
+    assert (tmp_path / "p.png").exists()
+    assert doc["builder"] == "sweep" and doc["flags"]["layout"] == "cwbvh8"
 
 
 def test_exr_round_trip_and_difference(tmp_path):
