@@ -63,20 +63,38 @@ def resolve_options(builder: str, options: dict) -> dict:
     return resolved
 
 
-def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress=None, **options) -> BVH:
+def check_finite(vertices: np.ndarray, faces: np.ndarray, drop_nonfinite: bool) -> int:
+    """The number of triangles with a NaN or infinite vertex coordinate; an error naming
+    how many (and the first) unless ``drop_nonfinite``, which leaves them out of the tree."""
+    if not faces.size:
+        return 0
+    bad = ~np.isfinite(vertices).all(axis=1)[faces.astype(np.int64)].all(axis=1)
+    count = int(np.count_nonzero(bad))
+    if count and not drop_nonfinite:
+        raise ValueError(f"{count:,} of {len(faces):,} triangles have NaN or infinite vertex "
+                         f"coordinates (the first: triangle {int(np.argmax(bad))}); pass "
+                         "drop_nonfinite=True to leave them out of the tree")
+    return count
+
+
+def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress=None,
+          drop_nonfinite: bool = False, **options) -> BVH:
     """Build (or load from the disk cache) a BVH over triangles ``faces`` of ``vertices``.
 
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
     options, and stored after a build; a cached BVH has ``cached=True``, the original
-    build's ``build_seconds`` and ``load_seconds``, the time taken to find and load it. Before building
-    (not on a cache hit) the host memory the builder needs is estimated: when it exceeds
-    what is available, memory.InsufficientMemoryError (a MemoryError) says so.
+    build's ``build_seconds`` and ``load_seconds``, the time taken to find and load it.
+    Triangles with NaN or infinite vertex coordinates are an error, or with
+    ``drop_nonfinite`` left out (counted in ``excluded``). Before building (not on a cache
+    hit) the host memory the builder needs is estimated: when it exceeds what is available,
+    memory.InsufficientMemoryError (a MemoryError) says so.
     """
     t0 = perf_counter()
     if builder not in BUILDERS:
         raise ValueError(f"unknown builder {builder!r}; valid builders: {', '.join(sorted(BUILDERS))}")
     vertices, faces = validate_mesh(vertices, faces)
+    check_finite(vertices, faces, drop_nonfinite)
     options = resolve_options(builder, options)
     key = build_cache.cache_key(vertices, faces, builder, options) if cache else None
     if key is not None:

@@ -24,7 +24,7 @@ from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
 from .compare import Agreement
 from .mitsuba_trace import mitsuba_any, mitsuba_closest
 from .primary_rays import primary_rays
-from .scene_triangles import load_scene, scene_triangles
+from .scene_triangles import finite_box, load_scene, scene_triangles
 from .timing import kernel_ms, median_ms
 
 RAY_TYPES = ("primary", "ao", "diffuse")
@@ -45,6 +45,7 @@ class BenchOptions:
     builder: str = "sah"
     ao_radius: float | None = None      # None: the scene manifest's, else a default
     skip_unsupported: bool = False
+    drop_nonfinite: bool = False
     overrides: dict = field(default_factory=dict)   # flag overrides applied to every config
     stats: bool = True                  # per-ray work counters from one extra untimed launch
     mitsuba: bool = True                # also trace with Mitsuba (False: travlab timings only)
@@ -151,7 +152,7 @@ KEEP_SETUPS = 2
 
 def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
     key = (str(ref.xml_path), dk.backend().name, opts.resolution, opts.spp2, opts.sort,
-           opts.batch_size, opts.ao_radius, opts.builder, opts.skip_unsupported,
+           opts.batch_size, opts.ao_radius, opts.builder, opts.skip_unsupported, opts.drop_nonfinite,
            tuple(opts.ray_types))
     if key in _setups:
         return _setups[key]
@@ -159,16 +160,15 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
         _setups.pop(next(iter(_setups)))
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)
-    soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported)
+    soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported,
+                           drop_nonfinite=opts.drop_nonfinite)
     progress.stage(f"{ref.name}: building BVH ({opts.builder}, {soup.n_triangles:,} triangles)",
                    total=soup.n_triangles)
     t0 = time.perf_counter()
-    bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build)
+    bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build,
+                   drop_nonfinite=opts.drop_nonfinite)
     build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0   # cached: the original build's
-    if soup.n_triangles:
-        scene_box = (soup.vertices.min(0).astype(np.float64), soup.vertices.max(0).astype(np.float64))
-    else:
-        scene_box = (np.zeros(3), np.ones(3))
+    scene_box = finite_box(soup.vertices)
     diag = float(np.linalg.norm(scene_box[1] - scene_box[0]))
     ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * diag
     setup = SceneSetup(scene, soup, bvh, build_seconds, scene_box, ao_radius, {})
@@ -205,7 +205,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
               "build_seconds": build_seconds,
               "bvh": bvh.stats(), "resolution": list(opts.resolution or
                                                      scene.sensors()[0].film().crop_size()),
-              "skipped_shapes": soup.skipped}
+              "skipped_shapes": soup.skipped, "nonfinite_shapes": soup.nonfinite}
     for ray_type in opts.ray_types:
         batches = sets[ray_type]
         n_rays = sum(len(b) for b in batches)

@@ -62,6 +62,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--builder", default="sah",
                    help="BVH builder(s), comma-separated: sah, sweep, sbvh (each scene is run once per builder)")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
+    b.add_argument("--drop-nonfinite", action="store_true",
+                   help="leave triangles with NaN/inf vertices out of travlab's tree (default: an error)")
     b.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
     b.add_argument("--ablate", metavar="BASE", default=None,
@@ -125,7 +127,8 @@ def cmd_bench(args, console):
                         warmup=args.warmup if args.warmup is not None else (2 if cuda else 1),
                         repeats=args.repeats or (10 if cuda else 3), sort=not args.no_sort,
                         batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
-                        skip_unsupported=args.skip_unsupported, overrides=overrides)
+                        skip_unsupported=args.skip_unsupported, drop_nonfinite=args.drop_nonfinite,
+                        overrides=overrides)
     from drjit_kernels.build import BUILDERS
     builders = [b.strip() for b in args.builder.split(",") if b.strip()]
     for b in builders:

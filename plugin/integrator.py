@@ -53,7 +53,7 @@ from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secon
                                           sorted_batches)
 
 from .mitsuba_trace import mitsuba_any, mitsuba_closest
-from .scene_triangles import scene_triangles
+from .scene_triangles import finite_box, scene_triangles
 
 NAME = "traversal"
 RAY_TYPES = ("primary", "ao", "diffuse")
@@ -90,6 +90,7 @@ PROPERTIES = {
     "stats": ("bool", False, (False, True)),
     "sort": ("bool", False, (False, True)),
     "skip_unsupported": ("bool", False, (False, True)),
+    "drop_nonfinite": ("bool", False, (False, True)),
     "builder": ("string", "sah", tuple(BUILDERS)),
     **{name: (_flag_kind(name), None, CHOICES.get(name, f"see TraversalConfig.{name}"))
        for name in FIELDS},
@@ -204,22 +205,25 @@ def _fingerprint(scene) -> tuple:
             tuple(bbox.min), tuple(bbox.max))
 
 
-def scene_data(scene, skip_unsupported: bool = False, progress=None, builder: str = "sah") -> SceneData:
+def scene_data(scene, skip_unsupported: bool = False, progress=None, builder: str = "sah",
+               drop_nonfinite: bool = False) -> SceneData:
     """Triangles and BVH of ``scene``, cached per scene object (and by dk.build on disk)."""
-    key = (_fingerprint(scene), skip_unsupported, builder)
+    key = (_fingerprint(scene), skip_unsupported, builder, drop_nonfinite)
     if key in _SCENES:
         _SCENES.move_to_end(key)
         return _SCENES[key]
-    soup = scene_triangles(scene, skip_unsupported=skip_unsupported)
+    soup = scene_triangles(scene, skip_unsupported=skip_unsupported, drop_nonfinite=drop_nonfinite)
     v = soup.vertices.astype(np.float64)
     f = soup.faces.astype(np.int64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) if len(f) else np.zeros((0, 3))
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    box = (v.min(0), v.max(0)) if len(v) else (np.zeros(3), np.ones(3))
+    with np.errstate(invalid="ignore"):
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) if len(f) else np.zeros((0, 3))
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    box = finite_box(v)
     data = SceneData(soup=soup, normals=n, box=box)
     if soup.n_triangles:
         cb = (lambda done, total: progress("building BVH", done, total)) if progress else None
-        data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb)
+        data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb,
+                            drop_nonfinite=drop_nonfinite)
     _SCENES[key] = data
     while len(_SCENES) > MAX_CACHED_SCENES:
         _SCENES.popitem(last=False)
@@ -348,6 +352,7 @@ def _make_class():
             self.stats = opts["stats"]
             self.sort = opts["sort"]
             self.skip_unsupported = opts["skip_unsupported"]
+            self.drop_nonfinite = opts["drop_nonfinite"]
             self.builder = opts["builder"]
             #: the properties as given (typed), e.g. to derive a variant of this integrator.
             self.properties = dict(opts["given"])
@@ -406,7 +411,7 @@ def _make_class():
                 sensor = scene.sensors()[sensor]
             _sync_backend()
             progress = self.progress or _NoProgress()
-            data = scene_data(scene, self.skip_unsupported, progress, self.builder)
+            data = scene_data(scene, self.skip_unsupported, progress, self.builder, self.drop_nonfinite)
             inter = _Mitsuba(data) if self.reference else _Kernels(data, self.config, self.stats)
             film = sensor.film()
             w, h = (int(x) for x in film.crop_size())

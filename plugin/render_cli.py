@@ -63,6 +63,8 @@ def add_parser(subparsers):
     r.add_argument("--sort", action="store_true",
                    help="sort secondary rays by their 6D Morton key (the benchmark protocol)")
     r.add_argument("--builder", default=None, help="BVH builder: sah (default), sweep, sbvh")
+    r.add_argument("--drop-nonfinite", action="store_true",
+                   help="leave triangles with NaN/inf vertices out of travlab's tree (default: an error)")
     r.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
     for name in FIELDS:
@@ -108,6 +110,8 @@ def integrator_dict(args, base: dict, reference: bool, stats: bool, ao_radius) -
         d["sort"] = True
     if args.skip_unsupported:
         d["skip_unsupported"] = True
+    if args.drop_nonfinite:
+        d["drop_nonfinite"] = True
     if args.builder:
         d["builder"] = args.builder
     if ao_radius is not None:

@@ -22,6 +22,7 @@ class TriangleSoup:
     shapes: list                      # per mesh shape: (name, first triangle id, triangle count)
     id_table: object                  # mi.UInt32: shape registry id -> first global triangle id
     skipped: list = field(default_factory=list)   # names of non-mesh shapes left out
+    nonfinite: list = field(default_factory=list) # shapes with NaN/inf triangles (dropped from the tree)
     scene: object = None              # the mi.Scene Mitsuba's intersector should trace
 
     @property
@@ -32,6 +33,13 @@ class TriangleSoup:
         """Global triangle ids of Mitsuba hits (``pi.shape``, ``pi.prim_index``)."""
         sid = dr.reinterpret_array(mi.UInt32, shape_ptr)
         return dr.gather(mi.UInt32, self.id_table, sid) + prim_index
+
+
+def finite_box(vertices: np.ndarray):
+    """(lo, hi) float64 of the finite vertices (the unit box when there are none)."""
+    v = np.asarray(vertices, np.float64)
+    v = v[np.isfinite(v).all(axis=1)]
+    return (v.min(0), v.max(0)) if len(v) else (np.zeros(3), np.ones(3))
 
 
 def _shape_name(shape) -> str:
@@ -50,12 +58,16 @@ def load_scene(path, **params) -> mi.Scene:
         raise SceneError(f"could not load scene {path}: {e}") from None
 
 
-def scene_triangles(scene, skip_unsupported: bool = False) -> TriangleSoup:
+def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool = False) -> TriangleSoup:
     """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup.
 
     Analytic shapes (sphere, disk, cylinder, ...) and instances cannot be traced by the
     travlab kernels: they raise SceneError naming them, unless ``skip_unsupported``, in
     which case they are left out here AND from the scene Mitsuba traces for comparison.
+    Triangles with NaN or infinite vertex coordinates raise SceneError naming the shapes and
+    how many, unless ``drop_nonfinite``: they stay in the soup and the BVH build leaves them
+    out (drjit_kernels.build(drop_nonfinite=True)); Mitsuba keeps them, and neither
+    intersector can hit them.
     """
     if not isinstance(scene, mi.Scene):
         scene = load_scene(scene)
@@ -73,9 +85,13 @@ def scene_triangles(scene, skip_unsupported: bool = False) -> TriangleSoup:
     max_id = 0
     ids = []
     v_base = t_base = 0
+    nonfinite = []
     for m in meshes:
         v = np.array(m.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
         f = np.array(m.faces_buffer(), dtype=np.uint32).reshape(-1, 3)
+        bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)[f.astype(np.int64)].all(axis=1))) if len(f) else 0
+        if bad:
+            nonfinite.append(f"{_shape_name(m)} ({bad:,} of {len(f):,})")
         sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(m))[0])
         ids.append((sid, t_base))
         max_id = max(max_id, sid)
@@ -84,6 +100,11 @@ def scene_triangles(scene, skip_unsupported: bool = False) -> TriangleSoup:
         faces.append(f + np.uint32(v_base))
         v_base += len(v)
         t_base += len(f)
+    if nonfinite and not drop_nonfinite:
+        raise SceneError(f"triangles with NaN or infinite vertex coordinates in {len(nonfinite)} "
+                         f"shape(s): {', '.join(nonfinite[:5])}{' ...' if len(nonfinite) > 5 else ''}. "
+                         "Pass drop_nonfinite=True (--drop-nonfinite) to leave them out of "
+                         "travlab's tree (they cannot be hit).")
     table = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
     for sid, base in ids:
         table[sid] = base
@@ -96,4 +117,4 @@ def scene_triangles(scene, skip_unsupported: bool = False) -> TriangleSoup:
         vertices=np.concatenate(verts) if verts else np.zeros((0, 3), np.float32),
         faces=np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32),
         shapes=shapes, id_table=mi.UInt32(table), skipped=[_shape_name(s) for s in others],
-        scene=trace_scene)
+        nonfinite=nonfinite, scene=trace_scene)

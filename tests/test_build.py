@@ -237,6 +237,17 @@ def test_non_finite_vertices_are_excluded():
     assert not np.isin([1, 10], bvh.prim_index).any()
 
 
+def test_non_finite_vertices_are_an_error_unless_dropped(cache_dir):
+    v, f = random_soup(40, seed=3)
+    v = v.copy()
+    v[7, 2] = np.nan
+    v[20, 0] = -np.inf
+    with pytest.raises(ValueError, match=r"2 of 40 triangles have NaN or infinite vertex coordinates "
+                                         r"\(the first: triangle 2\); pass drop_nonfinite=True"):
+        build(v, f)
+    assert build(v, f, drop_nonfinite=True).excluded == 2
+
+
 def test_all_excluded_gives_empty_root():
     v = np.full((6, 3), np.nan, np.float32)
     f = np.arange(6, dtype=np.uint32).reshape(2, 3)

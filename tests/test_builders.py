@@ -117,7 +117,7 @@ def test_awkward_inputs(builder):
         vs, fs = random_soup(300, seed=8)
         cases.append(((vs * np.float32(scale)).astype(np.float32), fs))                          # extreme scales
     for v, f in cases:
-        check_any(builder, dk.build(v, f, builder=builder, cache=False), v, f)
+        check_any(builder, dk.build(v, f, builder=builder, cache=False, drop_nonfinite=True), v, f)
 
 
 @pytest.mark.parametrize("builder", ("sweep", "sbvh"))

@@ -278,7 +278,7 @@ def test_empty_scene():
 
 def test_all_triangles_excluded():
     v = np.full((3, 3), np.nan, np.float32)
-    bvh = built(v, np.arange(3, dtype=np.uint32).reshape(1, 3))
+    bvh = built(v, np.arange(3, dtype=np.uint32).reshape(1, 3), drop_nonfinite=True)
     wide = collapse_to_wide(bvh)
     assert wide.n_nodes == 1 and (wide.child_kind == EMPTY).all() and wide.n_triangles == 1
 

@@ -244,7 +244,8 @@ def test_hostile_scenes_and_rays_agree_with_float64(scene):
     v, f = make_scene(scene["kind"], scene["n"], scene["seed"], scene["scale"], scene["duplicates"],
                       scene["degenerate"], scene["nonfinite"], scene.get("offset", 0.0))
     o, d, tmin, tmax = hostile_rays(np.random.default_rng(scene["seed"] + 1), v, f)
-    bvh = dk.build(v, f, builder=scene["builder"], max_leaf_size=scene["max_leaf_size"], cache=False)
+    bvh = dk.build(v, f, builder=scene["builder"], max_leaf_size=scene["max_leaf_size"], cache=False,
+                   drop_nonfinite=True)
     finite = np.isfinite(v[f.astype(np.int64)]).all(axis=(1, 2))
     assert bvh.excluded == int((~finite).sum())
     for accel in both_layouts(bvh):

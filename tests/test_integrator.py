@@ -87,13 +87,14 @@ def _xml_property(name, value):
 def test_every_property_parses_from_xml():
     flags = plugin.dk.resolve_config("kepler", triangle_test="watertight", stack_size=48).flags()
     own = {"rays": "diffuse", "config": "fermi", "ao_radius": 2, "samples": 3, "reference": False,
-           "stats": True, "sort": True, "skip_unsupported": True, "builder": "sweep"}
+           "stats": True, "sort": True, "skip_unsupported": True, "builder": "sweep",
+           "drop_nonfinite": True}
     assert set(own) | set(flags) == set(integrator.PROPERTIES)
     integ = small_scene("".join(_xml_property(k, v) for k, v in {**own, **flags}.items())).integrator()
     assert integ.config == plugin.dk.TraversalConfig(**flags)
     assert (integ.rays, integ.ao_radius, integ.samples) == ("diffuse", 2.0, 3)
     assert (integ.reference, integ.stats, integ.sort, integ.skip_unsupported) == (False, True, True, True)
-    assert integ.builder == "sweep"
+    assert integ.builder == "sweep" and integ.drop_nonfinite is True
     assert integ.aov_names() == list(integrator.AOVS + integrator.STATS_AOVS)
     assert "TraversalIntegrator" in str(integ)
 

@@ -92,3 +92,46 @@ def test_obj_and_ply_files(tmp_path):
     soup = scene_triangles(str(path))
     assert soup.n_triangles == 4
     assert sorted(set(np.round(soup.vertices[:, 2], 6))) == [0.0, 1.0]
+
+
+def _mesh_with_nan(name="bad"):
+    """Two triangles in front of the camera and one with a NaN vertex."""
+    m = mi.Mesh(name, 9, 3)
+    params = mi.traverse(m)
+    nan = float("nan")
+    params["vertex_positions"] = mi.Float([-2, -2, 0, 2, -2, 0, 2, 2, 0,
+                                           -2, -2, 0, 2, 2, 0, -2, 2, 0,
+                                           nan, 0, 0, 1, 1, 0, 0, 1, 1])
+    params["faces"] = mi.UInt32(list(range(9)))
+    params.update()
+    return m
+
+
+def test_nonfinite_vertices_are_an_error_naming_the_shape_unless_dropped(tmp_path):
+    scene = mi.load_dict({"type": "scene", "bad": _mesh_with_nan()})
+    with pytest.raises(SceneError, match=r"NaN or infinite vertex coordinates in 1 shape\(s\): "
+                                         r"\w+ 'bad' \(1 of 3\).*--drop-nonfinite"):
+        scene_triangles(scene)
+    soup = scene_triangles(scene, drop_nonfinite=True)
+    assert soup.n_triangles == 3 and soup.nonfinite == [soup.nonfinite[0]] and "bad" in soup.nonfinite[0]
+
+    # From a file, Mitsuba's own loader already refuses such a mesh, naming the file.
+    _mesh_with_nan().write_ply(str(tmp_path / "bad.ply"))
+    path = write(tmp_path, '<shape type="ply" id="bad"><string name="filename" value="bad.ply"/></shape>')
+    with pytest.raises(SceneError, match=r"scene.xml.*bad.ply"):
+        load_scene(path)
+
+
+def test_nonfinite_triangles_dropped_render_like_mitsuba():
+    """An in-memory scene (where Mitsuba does not check) rendered with drop_nonfinite: the
+    NaN triangle is out of travlab's tree; every pixel agrees with Mitsuba's intersector."""
+    sensor = {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 5], [0, 0, 0], [0, 1, 0]),
+              "film": {"type": "hdrfilm", "width": 16, "height": 12}}
+    scene = mi.load_dict({"type": "scene", "bad": _mesh_with_nan(), "sensor": sensor})
+    from plugin.integrator import scene_data
+    with pytest.raises(SceneError, match="drop-nonfinite"):
+        scene_data(scene)
+    props = {"type": "traversal", "rays": "primary", "drop_nonfinite": True}
+    ours = np.array(mi.render(scene, integrator=mi.load_dict(props)))
+    ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True})))
+    assert np.array_equal(ours[..., 4] > 0, ref[..., 4] > 0) and (ours[..., 4] > 0).mean() > 0.3
