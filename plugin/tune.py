@@ -2,8 +2,9 @@
 best configuration for the ``auto`` preset.
 
 Coordinate descent from ``baseline``: for each flag in turn, every value it can take with
-the others fixed is timed on the given scenes and ray types, and the fastest is kept;
-passes repeat until nothing changes. The score is the geometric mean of MRays/s over all
+the others fixed is timed on the given scenes and ray types, and the fastest is kept when it
+beats the current configuration, timed in the same step, by more than 1%; passes repeat until
+nothing changes. The score is the geometric mean of MRays/s over all
 (scene, ray type) pairs, so no single ray type dominates.
 """
 
@@ -56,10 +57,15 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
                             key=lambda x: -x[0])
             log(f"{flag}: " + ", ".join(f"{flag}={str(trial[flag]).lower()} {s:.2f}"
                                         for s, _, trial in scored))
-            top_score, _, top = scored[0]
-            if top != best and (best_score is None or top_score > best_score * 1.01):
+            # Against the current best as measured in this same step (scores of different
+            # steps are different runs): switch only for a 1% gain.
+            top_score, top_spec, top = scored[0]
+            current = score(rows, _spec(best))
+            if top_spec != _spec(best) and top_score > current * 1.01:
                 best, changed = {k: v for k, v in top.items() if v != getattr(TraversalConfig(), k)}, True
-            best_score = max(top_score, best_score or 0.0)
+                best_score = top_score
+            else:
+                best_score = current
         if not changed:
             break
     return best, best_score, all_rows
