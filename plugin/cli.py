@@ -48,9 +48,10 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("scenes", nargs="*", metavar="SCENE",
                    help="scene XML, folder or known name (default: the built-in scene)")
     b.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
-    b.add_argument("--configs", default="baseline",
+    b.add_argument("--configs", default="baseline,auto",
                    help="comma-separated configs: PRESET[:flag=value...], presets baseline, tesla, "
-                        "fermi, kepler; e.g. kepler,kepler:int_minmax=false")
+                        "fermi, kepler and auto (the tuned or default best of this backend); "
+                        "e.g. kepler,kepler:int_minmax=false (default: baseline,auto)")
     b.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
     b.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
     b.add_argument("--spp2", type=_positive_int, default=32, help="secondary rays per primary hit")

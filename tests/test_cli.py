@@ -71,6 +71,12 @@ def test_bad_arguments_exit_with_usage(argv, capsys):
     assert "travlab bench" in capsys.readouterr().err
 
 
+def test_main_job_defaults_to_the_paper_baseline_and_auto():
+    from plugin.cli import parser
+    args = parser().parse_args(["bench"])
+    assert args.configs == "baseline,auto" and args.scenes == [] and args.builder == "sah"
+
+
 def test_scenes_lists_builtin(capsys):
     assert main(["scenes"]) == 0
     assert "hall" in capsys.readouterr().out
@@ -127,7 +133,7 @@ def test_interrupted_benchmark_keeps_completed_results(tmp_path, monkeypatch):
     monkeypatch.setattr(pb, "bench_scene", interrupt_second)
     out = tmp_path / "r.json"
     rc = main(["bench", "hall:30k", "hall:40k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
-               "--rays", "primary,ao", "--json", str(out)])
+               "--rays", "primary,ao", "--configs", "baseline", "--json", str(out)])
     assert rc == 130
     doc = json.loads(out.read_text())
     assert doc["interrupted"] is True
@@ -150,6 +156,6 @@ def test_results_are_on_disk_after_each_scene(tmp_path, monkeypatch):
     out = tmp_path / "r.json"
     with pytest.raises(SystemExit):
         main(["bench", "hall:30k", "hall:40k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
-              "--rays", "primary", "--json", str(out)])
+              "--rays", "primary", "--configs", "baseline", "--json", str(out)])
     doc = json.loads(out.read_text())
     assert doc["partial"] is True and [r["scene"] for r in doc["runs"]] == ["hall:30000"]
