@@ -238,6 +238,27 @@ def _empty_bvh(n_triangles: int) -> BVH:
                prim_index=np.zeros(0, np.uint32), n_triangles=n_triangles)
 
 
+def start_build(vertices, faces, leaf_max: int, max_depth: int):
+    """What every builder does first: (n_triangles, ids, tri) of the triangles with finite
+    vertices (triangle_bounds), after checking that they can fit a tree of ``max_depth``
+    levels with leaves of at most ``leaf_max``."""
+    n_triangles = int(np.shape(faces)[0])
+    ids, tri = triangle_bounds(vertices, faces)
+    n_refs = ids.shape[0]
+    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
+        raise ValueError(
+            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
+            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
+    return n_triangles, ids, tri
+
+
+def empty_build(n_triangles: int, progress=None):
+    """(bvh, depth) of a build with no triangle to place: the empty root."""
+    if progress is not None:
+        progress(0, 0)
+    return _empty_bvh(n_triangles), 0
+
+
 def build_sah(vertices, faces, *, max_leaf_size: int = 8, bins: int = 32, max_depth: int = MAX_DEPTH,
               node_cost: float = 1.0, triangle_cost: float = 1.0, progress=None) -> BVH:
     """Build a BVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3) with binned SAH.
@@ -257,24 +278,15 @@ def build_sah(vertices, faces, *, max_leaf_size: int = 8, bins: int = 32, max_de
     if leaf_max < 1 or options["bins"] < 2 or max_depth < 0:
         raise ValueError(f"build_sah needs max_leaf_size >= 1, bins >= 2 and max_depth >= 0, got {options}")
 
-    n_triangles = int(np.shape(faces)[0])
-    ids, tri = triangle_bounds(vertices, faces)
-    n_refs = ids.shape[0]
-    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
-        raise ValueError(
-            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
-            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
-
-    if n_refs == 0:
-        bvh, depth = _empty_bvh(n_triangles), 0
-        if progress is not None:
-            progress(0, 0)
+    n_triangles, ids, tri = start_build(vertices, faces, leaf_max, max_depth)
+    if ids.shape[0] == 0:
+        bvh, depth = empty_build(n_triangles, progress)
     else:
         bvh, depth = _build(ids, tri, n_triangles, options, progress)
 
     bvh.builder = "sah"
     bvh.options = options
-    bvh.excluded = n_triangles - n_refs
+    bvh.excluded = n_triangles - ids.shape[0]
     bvh.depth = depth
     bvh.sah_cost = sah_cost(bvh, options["node_cost"], options["triangle_cost"])
     bvh.build_seconds = perf_counter() - t0

@@ -29,7 +29,7 @@ from time import perf_counter
 
 import numpy as np
 
-from .build_sah import _area_dtype, _empty_bvh, _segment_bounds, half_area, triangle_bounds
+from .build_sah import _area_dtype, _segment_bounds, empty_build, half_area, start_build
 from .bvh import BVH, MAX_DEPTH, sah_cost
 
 _SHIFT = 32
@@ -353,17 +353,9 @@ def build_top_down(name: str, vertices, faces, options: dict, progress=None, mak
     leaf_max, max_depth = options["max_leaf_size"], options["max_depth"]
     if leaf_max < 1 or max_depth < 0:
         raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
-    n_triangles = int(np.shape(faces)[0])
-    ids, tri = triangle_bounds(vertices, faces)
-    n_refs = ids.shape[0]
-    if max_depth < 62 and n_refs > leaf_max * 2 ** max_depth:
-        raise ValueError(
-            f"{n_refs} triangles cannot fit a BVH of depth <= {max_depth} with <= {leaf_max} triangles "
-            f"per leaf (at most {leaf_max * 2 ** max_depth}); raise max_depth or max_leaf_size")
-    if n_refs == 0:
-        bvh, depth = _empty_bvh(n_triangles), 0
-        if progress is not None:
-            progress(0, 0)
+    n_triangles, ids, tri = start_build(vertices, faces, leaf_max, max_depth)
+    if ids.shape[0] == 0:
+        bvh, depth = empty_build(n_triangles, progress)
     else:
         box = np.ascontiguousarray(tri[:6])
         spatial = None
@@ -372,7 +364,7 @@ def build_top_down(name: str, vertices, faces, options: dict, progress=None, mak
         bvh, depth = build_levels(ids, box, n_triangles, options, progress, spatial)
     bvh.builder = name
     bvh.options = options
-    bvh.excluded = n_triangles - n_refs
+    bvh.excluded = n_triangles - ids.shape[0]
     bvh.depth = depth
     bvh.sah_cost = sah_cost(bvh, options["node_cost"], options["triangle_cost"])
     bvh.build_seconds = perf_counter() - t0
