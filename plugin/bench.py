@@ -224,7 +224,8 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
         for name, cfg in configs:
             progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
             try:
-                ms, hits, counters = _time_ours(accel_for(cfg), batches, cfg, any_hit, opts)
+                accel = accel_for(cfg)
+                ms, hits, counters = _time_ours(accel, batches, cfg, any_hit, opts)
             except Exception as e:        # a failing config is reported; the others go on
                 progress.stage(f"{ref.name} {ray_type}: travlab {name} FAILED: {e}")
                 rows.append({**common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
@@ -253,9 +254,9 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                 "mitsuba_hits": agree.mitsuba_hits if opts.mitsuba else None,
                 "ao_radius": ao_radius if ray_type == "ao" else None,
                 "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
-                "bytes_per_triangle": accel_for(cfg).bytes_per_triangle(),
-                "layout_bytes": accel_for(cfg).bytes,
-                "wide_bvh": accel_for(cfg).wide.stats() if cfg.layout == "cwbvh8" else None,
+                "bytes_per_triangle": accel.bytes_per_triangle(),
+                "layout_bytes": accel.bytes,
+                "wide_bvh": accel.wide.stats() if cfg.layout == "cwbvh8" else None,
                 "stats": counters,
             })
     return rows
