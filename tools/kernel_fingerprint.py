@@ -1,0 +1,116 @@
+"""Hashes of the kernels ``dk.trace`` generates for every flag combination, layout,
+closest/any hit and with/without counters: two commits whose fingerprints match generate
+byte-identical kernels (Dr.Jit's kernel hash is a hash of the IR/PTX), so a refactor that
+keeps them equal cannot change speed.
+
+    python tools/kernel_fingerprint.py [--variant llvm_ad_rgb|cuda_ad_rgb] --out FILE
+    python tools/kernel_fingerprint.py --compare A.json B.json
+
+Uses only the public API (dk.build, dk.pack, dk.trace), so it runs on old commits too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+
+import numpy as np
+
+
+def combos():
+    """Every valid TraversalConfig that differs from the default in the kernel flags."""
+    import drjit_kernels as dk
+    space = {
+        "layout": ("bvh2", "cwbvh8"),
+        "loop": ("while_while", "if_if"),
+        "postpone": (0, 1, 2),
+        "persistent": (False, True),
+        "int_minmax": (False, True),
+        "node_fetch": ("gather", "texture"),
+        "triangle_fetch": ("gather", "texture"),
+        "triangle_test": ("woop", "moller_trumbore", "watertight"),
+    }
+    names = list(space)
+    for values in itertools.product(*space.values()):
+        flags = dict(zip(names, values))
+        try:
+            yield dk.TraversalConfig(**flags)
+        except ValueError:
+            continue
+
+
+def fingerprint(variant: str) -> dict:
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant(variant)
+    import drjit_kernels as dk
+    dk.set_backend("cuda" if variant.startswith("cuda") else "llvm")
+    rng = np.random.default_rng(7)
+    centres = rng.random((400, 3)) * 10
+    v = (centres[:, None, :] + rng.normal(scale=0.3, size=(400, 3, 3))).reshape(-1, 3).astype(np.float32)
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    bvh = dk.build(v, f, builder="sah", cache=False)
+    accels = {layout: dk.pack(bvh, layout=layout) for layout in ("bvh2", "cwbvh8")}
+    o = (rng.random((4096, 3)) * 10).astype(np.float32)
+    d = rng.normal(size=(4096, 3)).astype(np.float32)
+    rays = dk.Rays.from_numpy(o, d, 0.0, 1e30)
+    out = {}
+    for cfg in combos():
+        for any_hit in (False, True):
+            for stats in (False, True):
+                key = ",".join(f"{k}={v}" for k, v in sorted(cfg.flags().items())) + \
+                      f",any_hit={any_hit},stats={stats}"
+                dk.trace(accels[cfg.layout], rays, cfg, any_hit=any_hit, stats=stats)
+                dr.sync_thread()        # first call: textures and other one-off set-up
+                with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+                    dr.kernel_history()
+                    hits = dk.trace(accels[cfg.layout], rays, cfg, any_hit=any_hit, stats=stats)
+                    dr.eval(hits.t)
+                    dr.sync_thread()
+                    h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+                main = max(h, key=lambda k: k["operation_count"])
+                out[key] = {"trace": main["hash"], "ops": main["operation_count"],
+                            "all": sorted(k["hash"] for k in h),
+                            "hits": int(np.count_nonzero(np.array(hits.hit)))}
+    return out
+
+
+def compare(a: dict, b: dict) -> int:
+    same = diff = 0
+    for key in sorted(set(a) | set(b)):
+        if key not in a or key not in b:
+            print(f"only in {'B' if key not in a else 'A'}: {key}")
+            diff += 1
+        elif a[key]["trace"] != b[key]["trace"] or a[key]["hits"] != b[key]["hits"]:
+            print(f"differs: {key}: ops {a[key]['ops']} vs {b[key]['ops']}, "
+                  f"hits {a[key]['hits']} vs {b[key]['hits']}")
+            diff += 1
+        else:
+            same += 1
+    print(f"{same} identical trace kernels, {diff} different")
+    return 1 if diff else 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument("--out")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"))
+    args = p.parse_args()
+    if args.compare:
+        a, b = (json.load(open(x))["kernels"] for x in args.compare)
+        return compare(a, b)
+    doc = {"variant": args.variant, "kernels": fingerprint(args.variant)}
+    text = json.dumps(doc, indent=1)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text)
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
