@@ -1,20 +1,22 @@
 """drjit_kernels: the Aila–Laine traversal kernels as Dr.Jit-traced code (no Mitsuba here).
 
     bvh   = build(vertices, faces, builder="sah")
-    accel = pack(bvh, vertices, faces, layout="bvh2")
+    accel = pack(bvh, layout="bvh2")
     hits  = trace(accel, rays, config, any_hit=False)
+
+Stage packages: ``build`` (builders, the neutral tree, wide collapse, cache), ``layout``
+(device layouts and their fetch paths), ``kernels`` (traversal loops, node steps,
+primitive tests, lane state), ``rays`` (ray buffers, Morton orders, secondary rays).
 """
 
-import numpy as np
-
 from .backend import backend, set_backend
-from .build import build as _build
-from .bvh import BVH, sah_cost
+from .build.bvh import BVH, sah_cost
 from .config import FIELDS, PRESETS, TraversalConfig, resolve_config
-from .layout_bvh2 import Bvh2, pack_bvh2
-from .layout_cwbvh8 import Cwbvh8, pack_cwbvh8
+from .layout.bvh2 import Bvh2, pack_bvh2
+from .layout.cwbvh8 import Cwbvh8, pack_cwbvh8
 from .rays import NO_HIT, Hits, Rays
 from .trace import trace
+from .build import build     # after the imports above: the name is the function, not the package
 
 LAYOUTS = {"bvh2": pack_bvh2, "cwbvh8": pack_cwbvh8}
 
@@ -32,11 +34,3 @@ def pack(bvh: BVH, layout: str = "bvh2", stack_size: int = 64, vertices=None, fa
         raise ValueError("pack() needs the BVH's triangles: build it with drjit_kernels.build, "
                          "or pass vertices= and faces=")
     return LAYOUTS[layout](bvh, vertices, faces, stack_size=stack_size)
-
-
-def build(vertices, faces, builder: str = "sah", **options) -> BVH:
-    """Build a BVH over triangles (numpy (N,3) float32 vertices, (M,3) uint32 faces)."""
-    bvh = _build(vertices, faces, builder=builder, **options)
-    bvh.vertices = np.asarray(vertices, np.float32)
-    bvh.faces = np.asarray(faces, np.uint32)
-    return bvh

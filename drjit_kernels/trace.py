@@ -6,14 +6,14 @@ import drjit as dr
 
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
-from .layout_bvh2 import Bvh2
-from .layout_cwbvh8 import Cwbvh8
+from .layout.bvh2 import Bvh2
+from .layout.cwbvh8 import Cwbvh8
 from .memory import check_trace_memory
-from .persistent import persistent_lanes
-from .rays import Hits, Rays
-from .traverse_cwbvh8 import trace_cwbvh8
-from .traverse_if_if import trace_if_if
-from .traverse_while_while import trace_while_while
+from .kernels.persistent import persistent_lanes
+from .rays.buffers import Hits, Rays
+from .kernels.cwbvh8 import trace_cwbvh8
+from .kernels.if_if import trace_if_if
+from .kernels.while_while import trace_while_while
 
 
 def canonical_rays(rays: Rays):

@@ -504,7 +504,7 @@ import _common as C
 
 fresh = C.setup_fresh()
 import drjit_kernels as dk
-from drjit_kernels.secondary_rays import DEFAULT_AO_FRACTION, secondary_rays, sorted_batches
+from drjit_kernels.rays.secondary import DEFAULT_AO_FRACTION, secondary_rays, sorted_batches
 from plugin.bench import UNBOUNDED
 from plugin.primary_rays import primary_rays
 from plugin.scene_triangles import load_scene, scene_triangles

@@ -17,7 +17,7 @@ import numpy as np
 import drjit_kernels as dk
 from drjit_kernels.config import parse_config_spec
 from drjit_kernels.memory import check_trace_memory
-from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
+from drjit_kernels.rays.secondary import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
                                           sorted_batches)
 from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
 

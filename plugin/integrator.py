@@ -48,8 +48,8 @@ import numpy as np
 import drjit_kernels as dk
 from drjit_kernels.build import BUILDERS
 from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
-from drjit_kernels.morton import morton_pixel_order
-from drjit_kernels.secondary_rays import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
+from drjit_kernels.rays.morton import morton_pixel_order
+from drjit_kernels.rays.secondary import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
                                           sorted_batches)
 
 from .mitsuba_trace import mitsuba_any, mitsuba_closest

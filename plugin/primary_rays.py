@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from drjit_kernels import Rays
-from drjit_kernels.morton import morton_pixel_order
+from drjit_kernels.rays.morton import morton_pixel_order
 
 
 def film_resolution(scene) -> tuple[int, int]:

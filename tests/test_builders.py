@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import drjit_kernels as dk
-from drjit_kernels import build_cache
+from drjit_kernels.build import cache as build_cache
 from drjit_kernels.build import BUILDERS, resolve_options
-from drjit_kernels.bvh import sah_cost
+from drjit_kernels.build.bvh import sah_cost
 from oracle import unexplained_mismatches
 from test_build import check_tree, node_depths, random_mesh, random_soup
 from test_kernel import rays, soup

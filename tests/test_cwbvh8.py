@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import drjit_kernels as dk
-from drjit_kernels.layout_cwbvh8 import dequantise, octant_signs, pack_arrays
+from drjit_kernels.layout.cwbvh8 import dequantise, octant_signs, pack_arrays
 
 from test_kernel import soup
 

@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 
 import drjit_kernels as dk
-from drjit_kernels import build_cache, memory
+from drjit_kernels import memory
+from drjit_kernels.build import cache as build_cache
 from drjit_kernels.build import BUILDERS, resolve_options
-from drjit_kernels.layout_bvh2 import pack_arrays
+from drjit_kernels.layout.bvh2 import pack_arrays
 
 REPO = Path(__file__).resolve().parents[1]
 ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")
@@ -53,7 +54,7 @@ WRITER = textwrap.dedent("""
     import numpy as np
     sys.path.insert(0, sys.argv[1])
     warnings.simplefilter("error")                 # a warning about an unusable file fails
-    from drjit_kernels import build_cache
+    from drjit_kernels.build import cache as build_cache
     from drjit_kernels.build import build, resolve_options, validate_mesh
     from test_faults import digest, soup
     go, me = Path(sys.argv[2]), Path(sys.argv[3])

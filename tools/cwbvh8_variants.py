@@ -25,9 +25,9 @@ import drjit as dr
 
 import plugin
 from drjit_kernels.backend import backend
-from drjit_kernels.layout_cwbvh8 import WIDTH
-from drjit_kernels.ray_box import CONSERVATIVE, vmax, vmin
-from drjit_kernels.wide_node_step import fetch_wide_node
+from drjit_kernels.layout.cwbvh8 import WIDTH
+from drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
+from drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
 from plugin.bench import BenchOptions, bench_scene, prepare_scene
 from plugin.progress import BenchProgress
 from plugin.report import print_table, result_document
@@ -52,7 +52,7 @@ def quantised_planes(word):
 
 def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
                 stats: bool = False, o=None):
-    """drjit_kernels.wide_node_step.visit_wide_node as it was with the magic-number byte
+    """drjit_kernels.kernels.node_cwbvh8.visit_wide_node as it was with the magic-number byte
     decode and SWAR meta decode (measured slower on the H100: see the module docstring).
 
     Given the ray origin ``o`` the box test is conservative, as ray_box's for the
@@ -169,7 +169,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     variant = plugin.use_variant(args.variant)
     import drjit_kernels as dk
-    import drjit_kernels.traverse_cwbvh8 as kernel
+    import drjit_kernels.kernels.cwbvh8 as kernel
     from rich.console import Console
     from scenes.search import resolve
     out = Path(args.out)
@@ -191,8 +191,8 @@ def main(argv=None):
                         setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
                         setup.accels.clear()
                     if collapse_options:
-                        from drjit_kernels.collapse_wide import collapse_to_wide
-                        from drjit_kernels.layout_cwbvh8 import pack_cwbvh8
+                        from drjit_kernels.build.collapse_wide import collapse_to_wide
+                        from drjit_kernels.layout.cwbvh8 import pack_cwbvh8
                         soup = setup.soup
                         wide = collapse_to_wide(setup.bvh, vertices=soup.vertices, faces=soup.faces,
                                                 **collapse_options)

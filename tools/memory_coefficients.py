@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drjit_kernels.build import BUILDERS  # noqa: E402
-from drjit_kernels.layout_bvh2 import pack_arrays  # noqa: E402
+from drjit_kernels.layout.bvh2 import pack_arrays  # noqa: E402
 
 
 def soup(n, seed=0, size=0.05):

@@ -14,9 +14,9 @@ import ctypes
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 from .ray_box import inverse_direction
-from .triangle_test import ray_setup
+from .triangle import ray_setup
 
 #: lanes per LLVM worker thread: Dr.Jit splits LLVM kernels into blocks of this size.
 LLVM_LANES_PER_THREAD = 16384

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
-from .backend import backend, upload
+from ..backend import backend, upload
 
 #: tri value of a ray that hit nothing.
 NO_HIT = 0xFFFFFFFF

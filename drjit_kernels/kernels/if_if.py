@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 from .lane_state import (ENTRYPOINT_SENTINEL, finish_and_fetch, output_buffers, results,
                          start_traversal)
 from .persistent import first_rays
 from .syntax import syntax
-from .traversal_step import visit_node
-from .triangle_test import test_slot
+from .node_bvh2 import visit_node
+from .triangle import test_slot
 
 
 @syntax

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 from .lane_state import finish_and_fetch, output_buffers, results
-from .layout_cwbvh8 import ROOT_GROUP
+from ..layout.cwbvh8 import ROOT_GROUP
 from .persistent import first_rays
 from .syntax import syntax
-from .triangle_test import intersect_record
-from .wide_node_step import ray_octant_inverse, visit_wide_node
+from .triangle import intersect_record
+from .node_cwbvh8 import ray_octant_inverse, visit_wide_node
 
 #: node groups with no inner child left have bits <= this.
 NO_INNER = 0x00FFFFFF

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 from .persistent import load_ray
 
 #: bottom-of-stack marker of the 2012 kernels; never a valid node or leaf address.

@@ -29,7 +29,7 @@ from time import perf_counter
 
 import numpy as np
 
-from .build_sah import _area_dtype, _segment_bounds, empty_build, half_area, start_build
+from .binned import _area_dtype, _segment_bounds, empty_build, half_area, start_build
 from .bvh import BVH, MAX_DEPTH, sah_cost
 
 _SHIFT = 32

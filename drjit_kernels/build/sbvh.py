@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .build_sah import half_area
+from .binned import half_area
 from .bvh import BVH, MAX_DEPTH
-from .build_sweep import _neg_areas, _running_min, build_top_down, sortable, unsortable
+from .sweep import _neg_areas, _running_min, build_top_down, sortable, unsortable
 
 _CHUNK_CELLS = 1 << 21
 _CHUNK_REFS = 1 << 20

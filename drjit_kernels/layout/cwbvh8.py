@@ -32,11 +32,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backend import backend, upload
-from .bvh import BVH
-from .collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
+from ..backend import backend, upload
+from ..build.bvh import BVH
+from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from .fetch import FetchSources
-from .memory import check_pack_memory, cwbvh8_bytes
+from ..memory import check_pack_memory, cwbvh8_bytes
 from .woop import triangle_records
 
 WIDTH = 8

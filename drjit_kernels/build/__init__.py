@@ -1,4 +1,6 @@
-"""Public BVH build entry: validate the mesh, pick a builder, go through the disk cache."""
+"""BVH construction: the public entry ``build`` (validate the mesh, pick a builder, go
+through the disk cache), the builders (binned.py, sweep.py, sbvh.py), the neutral tree
+(bvh.py), the 8-wide collapse (collapse_wide.py) and the cache (cache.py)."""
 
 from __future__ import annotations
 
@@ -9,12 +11,12 @@ from time import perf_counter
 
 import numpy as np
 
-from . import build_cache
-from .build_sah import build_sah
-from .build_sbvh import build_sbvh
-from .build_sweep import build_sweep
+from . import cache as build_cache
+from .binned import build_sah
+from .sbvh import build_sbvh
+from .sweep import build_sweep
 from .bvh import BVH
-from .memory import check_build_memory
+from ..memory import check_build_memory
 
 BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
@@ -103,7 +105,7 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
             bvh.load_seconds = perf_counter() - t0
             if progress is not None:
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
-            return bvh
+            return _with_mesh(bvh, vertices, faces)
     check_build_memory(faces.shape[0], builder)
     bvh = BUILDERS[builder](vertices, faces, progress=progress, **options)
     if key is not None:
@@ -112,4 +114,11 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
         except OSError as exc:
             warnings.warn(f"could not write the BVH cache ({exc}); continuing without it", RuntimeWarning,
                           stacklevel=2)
+    return _with_mesh(bvh, vertices, faces)
+
+
+def _with_mesh(bvh: BVH, vertices, faces) -> BVH:
+    """The tree with the triangles it was built over, for pack()."""
+    bvh.vertices = np.asarray(vertices, np.float32)
+    bvh.faces = np.asarray(faces, np.uint32)
     return bvh

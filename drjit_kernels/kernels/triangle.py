@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
-from .fetch import fetch4
+from ..backend import backend
+from ..layout.fetch import fetch4
 from .triangle_moller_trumbore import intersect_moller_trumbore
 from .triangle_watertight import intersect_watertight, watertight_setup
 from .triangle_woop import intersect_woop
-from .woop import TERMINATOR_BITS
+from ..layout.woop import TERMINATOR_BITS
 
 
 def ray_setup(test: str, d):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 
 
 def _pick(a, k):

@@ -14,9 +14,9 @@ from typing import NamedTuple
 
 import drjit as dr
 
-from .backend import backend
-from .fetch import fetch4
-from .layout_cwbvh8 import WIDTH
+from ..backend import backend
+from ..layout.fetch import fetch4
+from ..layout.cwbvh8 import WIDTH
 from .ray_box import CONSERVATIVE, vmax, vmin
 
 

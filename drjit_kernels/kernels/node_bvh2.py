@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
-from .fetch import fetch4
+from ..backend import backend
+from ..layout.fetch import fetch4
 from .ray_box import intersect_children
 
 

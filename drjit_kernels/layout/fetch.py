@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
-from .backend import backend
+from ..backend import backend
 
 TEXTURE_WIDTH = 4096
 

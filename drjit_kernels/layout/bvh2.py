@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backend import backend, upload
-from .bvh import BVH
+from ..backend import backend, upload
+from ..build.bvh import BVH
 from .fetch import FetchSources
-from .memory import bvh2_bytes, check_pack_memory
+from ..memory import bvh2_bytes, check_pack_memory
 from .woop import TERMINATOR_BITS, triangle_records
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import backend
+from ..backend import backend
 
 #: |d| below this is replaced by copysign(2^-80, d): a power of two, so idir stays exact.
 DIR_EPSILON = 2.0 ** -80
