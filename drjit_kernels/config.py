@@ -7,52 +7,49 @@ line, under the same name. Presets follow Table 2 of the 2012 addendum.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-CHOICES = {
-    "loop": ("while_while", "if_if"),
-    "postpone": (0, 1, 2),
-    "persistent": (False, True),
-    "int_minmax": (False, True),
-    "node_fetch": ("gather", "texture"),
-    "triangle_fetch": ("gather", "texture"),
-    "triangle_test": ("woop", "moller_trumbore", "watertight"),
-    "layout": ("bvh2", "cwbvh8"),
-}
 
+def flag(default, choices=None, *, tune: bool = True, doc: str = ""):
+    """A TraversalConfig field: its default, its valid values (None: checked in
+    __post_init__), whether ``travlab tune`` varies it, and one line of help. Value parsing,
+    the command line, the integrator's properties and the tuner's space all read this."""
+    return field(default=default, metadata={"choices": choices, "tune": tune and choices is not None,
+                                            "doc": doc})
 
 
 @dataclass(frozen=True)
 class TraversalConfig:
-    """One traversal kernel variant.
+    """One traversal kernel variant; every field is a flag (see ``flag`` and each doc).
 
-    loop            while_while | if_if: the two loop structures of the 2009 paper.
-    postpone        0 | 1 | 2: leaves a lane holds back while it keeps traversing.
-    persistent      lanes that take new rays from a global counter.
-    fetch_threshold the Kepler kernel's dynamic-fetch rule (refill once fewer than this share of
-                    a warp's lanes work) needs a warp vote, which Dr.Jit lacks: only 1.0 is
-                    accepted, meaning a persistent lane refills whenever its SIMD packet or
-                    warp comes back to the outer loop (see persistent.py).
-    int_minmax      integer min/max on float bit patterns in the slab test (the VMIN/VMAX
-                    analogue); exact because tmin is clamped to +0 and origins/boxes carry no -0.0.
-    node_fetch      gather | texture: node data through plain gathers or the texture unit.
-    triangle_fetch  gather | texture: the same for triangle data.
-    triangle_test   woop | moller_trumbore | watertight.
-    stack_size      per-lane traversal stack entries (>= 2); the tree's depth must fit.
-    layout          bvh2: the paper's 64-byte two-child node; cwbvh8: the 80-byte compressed
-                    8-wide node of Ylitie et al. 2017 (no postpone: its kernel keeps leaves as
-                    triangle groups instead).
+    fetch_threshold: the Kepler kernel's dynamic-fetch rule (refill once fewer than this
+    share of a warp's lanes work) needs a warp vote, which Dr.Jit lacks: only 1.0 is
+    accepted, meaning a persistent lane refills whenever its SIMD packet or warp comes back
+    to the outer loop (kernels/persistent.py). int_minmax is exact because tmin is clamped
+    to +0 and origins/boxes carry no -0.0 (kernels/ray_box.py).
     """
-    loop: str = "while_while"
-    postpone: int = 0
-    persistent: bool = False
-    fetch_threshold: float = 1.0
-    int_minmax: bool = False
-    node_fetch: str = "gather"
-    triangle_fetch: str = "gather"
-    triangle_test: str = "woop"
-    stack_size: int = 64
-    layout: str = "bvh2"
+    # layout first: the tuner varies flags in field order, and postpone applies to bvh2 only.
+    layout: str = flag("bvh2", ("bvh2", "cwbvh8"), doc="device node layout: bvh2, the paper's "
+                       "64-byte two-child node; cwbvh8, the 80-byte compressed 8-wide node of "
+                       "Ylitie et al. 2017")
+    loop: str = flag("while_while", ("while_while", "if_if"),
+                     doc="the two loop structures of the 2009 paper")
+    postpone: int = flag(0, (0, 1, 2), doc="speculative traversal: leaves a lane parks while it "
+                         "keeps traversing (while_while, bvh2)")
+    persistent: bool = flag(False, (False, True),
+                            doc="persistent lanes that take new rays from a global counter")
+    fetch_threshold: float = flag(1.0, tune=False, doc="dynamic fetch: refill when fewer than "
+                                  "this share of lanes have work (only 1.0: no warp vote)")
+    int_minmax: bool = flag(False, (False, True), doc="integer min/max on float bits in the "
+                            "slab test (the VMIN/VMAX analogue)")
+    node_fetch: str = flag("gather", ("gather", "texture"),
+                           doc="node data through plain gathers or the texture unit")
+    triangle_fetch: str = flag("gather", ("gather", "texture"),
+                               doc="triangle data through plain gathers or the texture unit")
+    triangle_test: str = flag("woop", ("woop", "moller_trumbore", "watertight"),
+                              doc="ray-triangle test")
+    stack_size: int = flag(64, tune=False, doc="per-lane traversal stack entries (2..1024); "
+                           "the tree's depth must fit")
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -101,6 +98,14 @@ class TraversalConfig:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(TraversalConfig))
+#: flag -> its valid values, for the flags that have a list of them.
+CHOICES = {f.name: f.metadata["choices"] for f in dataclasses.fields(TraversalConfig)
+           if f.metadata["choices"] is not None}
+#: the flags ``travlab tune`` varies, in field order.
+TUNABLE = tuple(f.name for f in dataclasses.fields(TraversalConfig) if f.metadata["tune"])
+#: flag -> its one-line help.
+DOCS = {f.name: f.metadata["doc"] for f in dataclasses.fields(TraversalConfig)}
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(TraversalConfig)}
 
 #: Table 2 of the addendum, as far as this version expresses it (see README).
 PRESETS = {
@@ -131,26 +136,28 @@ def resolve_config(spec="baseline", **overrides) -> TraversalConfig:
 
 
 def parse_value(name: str, text: str):
-    """A flag value from text, typed as the field (errors name the flag and valid values)."""
+    """A flag value from text, typed as the field's default (errors name the flag and the
+    valid values)."""
     if name not in FIELDS:
         raise ValueError(f"unknown traversal flag {name!r}; valid flags: {', '.join(FIELDS)}")
     lowered = str(text).strip().lower()
-    if name in ("persistent", "int_minmax"):
+    kind = type(DEFAULTS[name])
+    if kind is bool:
         if lowered in ("1", "true", "yes", "on"):
             return True
         if lowered in ("0", "false", "no", "off"):
             return False
         raise ValueError(f"{name}={text!r}: valid values are true, false")
-    if name in ("postpone", "stack_size"):
+    if kind is int:
         try:
             return int(lowered)
         except ValueError:
             raise ValueError(f"{name}={text!r}: expected an integer") from None
-    if name == "fetch_threshold":
+    if kind is float:
         try:
             return float(lowered)
         except ValueError:
-            raise ValueError(f"fetch_threshold={text!r}: expected a number in (0, 1]") from None
+            raise ValueError(f"{name}={text!r}: expected a number") from None
     return lowered
 
 

@@ -9,7 +9,6 @@ from .config import TraversalConfig, parse_config_spec
 from .layout.bvh2 import Bvh2
 from .layout.cwbvh8 import Cwbvh8
 from .memory import check_trace_memory
-from .kernels.persistent import persistent_lanes
 from .rays.buffers import Hits, Rays
 from .kernels.cwbvh8 import trace_cwbvh8
 from .kernels.if_if import trace_if_if
@@ -54,19 +53,18 @@ def prepare_rays(rays: Rays):
     return prepared
 
 
+#: (layout, loop) -> kernel(accel, rays, cfg, any_hit, stats) -> (hitT, hitAddr, counters).
+KERNELS = {
+    ("bvh2", "while_while"): trace_while_while,
+    ("bvh2", "if_if"): trace_if_if,
+    ("cwbvh8", "while_while"): trace_cwbvh8,
+    ("cwbvh8", "if_if"): trace_cwbvh8,
+}
+
+
 def launch(accel, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
     """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
-    lanes = persistent_lanes(dr.width(prepared[3])) if cfg.persistent else 0
-    nodes, tris, verts = accel.sources(cfg)
-    if cfg.layout == "cwbvh8":
-        out = trace_cwbvh8(nodes, tris, verts, prepared, any_hit, cfg.int_minmax, cfg.stack_size,
-                           cfg.loop, cfg.triangle_test, stats, lanes)
-    elif cfg.loop == "while_while":
-        out = trace_while_while(nodes, tris, verts, prepared, any_hit, cfg.int_minmax,
-                                cfg.stack_size, cfg.postpone, cfg.triangle_test, stats, lanes)
-    else:
-        out = trace_if_if(nodes, tris, verts, prepared, any_hit, cfg.int_minmax,
-                          cfg.stack_size, cfg.triangle_test, stats, lanes)
+    out = KERNELS[cfg.layout, cfg.loop](accel, prepared, cfg, any_hit, stats)
     dr.eval(out)
     return out
 

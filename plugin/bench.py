@@ -8,7 +8,6 @@ rays unbounded (closest hit), trace kernels timed alone after warm-up (median of
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import drjit as dr
@@ -17,14 +16,13 @@ import numpy as np
 import drjit_kernels as dk
 from drjit_kernels.config import parse_config_spec
 from drjit_kernels.memory import check_trace_memory
-from drjit_kernels.rays.secondary import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
-                                          sorted_batches)
-from drjit_kernels.trace import check_accel, finish_hits, launch, prepare_rays
+from drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
 
 from .compare import Agreement
-from .mitsuba_trace import mitsuba_any, mitsuba_closest
-from .primary_rays import primary_rays
-from .scene_triangles import finite_box, load_scene, scene_triangles
+from .intersectors import MitsubaIntersector, TravlabIntersector
+from .pipeline import prepared_scene
+from .primary_rays import film_resolution, primary_rays
+from .scene_triangles import load_scene
 from .timing import kernel_ms, median_ms
 
 RAY_TYPES = ("primary", "ao", "diffuse")
@@ -57,17 +55,14 @@ class _NullProgress:
     def build(self, done, total): pass
 
 
-def _secondary_sets(soup, prim_rays, pixels, hits, scene_box, opts, ao_radius):
+def _secondary_sets(data, prim_rays, pixels, hits, opts, ao_radius):
     """The AO and diffuse ray batches (Rays) from the primary hits."""
     hit = hits["hit"]
     o, d, _, _ = prim_rays.to_numpy()
     o, d = o[hit].astype(np.float64), d[hit].astype(np.float64)
     p = o + d * hits["t"][hit][:, None]
-    f = soup.faces[hits["tri"][hit]]
-    v = soup.vertices.astype(np.float64)
-    normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    so, sd, _ = secondary_rays(p, normal, d, pixels[hit], opts.spp2, *scene_box)
-    batches = sorted_batches(so, sd, *scene_box, batch_size=opts.batch_size, sort=opts.sort)
+    so, sd, _ = data.secondary_rays(p, hits["tri"][hit], d, pixels[hit], opts.spp2)
+    batches = sorted_batches(so, sd, *data.box, batch_size=opts.batch_size, sort=opts.sort)
     out = {}
     for ray_type, tmax in (("ao", ao_radius), ("diffuse", UNBOUNDED)):
         if ray_type in opts.ray_types:
@@ -75,74 +70,56 @@ def _secondary_sets(soup, prim_rays, pixels, hits, scene_box, opts, ao_radius):
     return out
 
 
-def _time_ours(accel, batches, cfg, any_hit, opts):
-    prepared = [prepare_rays(b) for b in batches]
-    results = None
-    samples = []
+def time_intersector(inter, batches, any_hit: bool, opts):
+    """(median ms, numpy hits per batch) of ``inter`` on ``batches``: the kernel time of its
+    launches summed over the batches, after ``opts.warmup`` untimed runs."""
+    prepared = [inter.prepare(b) for b in batches]
+    samples, raw = [], None
     for rep in range(opts.warmup + opts.repeats):
-        total, results = 0.0, []
+        total, raw = 0.0, []
         for p in prepared:
-            out, ms = kernel_ms(launch, accel, p, cfg, any_hit)
+            out, ms = kernel_ms(inter.launch, p, any_hit)
             total += ms
-            results.append(out)
+            raw.append(out)
         if rep >= opts.warmup:
             samples.append(total)
-    hits = [finish_hits(accel, p[0], p[1], r[0], r[1]).numpy() for p, r in zip(prepared, results)]
-    counters = None
-    if opts.stats:     # one more, untimed launch with the counters compiled in
-        sums, busy, slots = {}, 0.0, 0.0
-        width = 32 if dk.backend().name == "cuda" else 16
-        for p in prepared:
-            _, _, c = launch(accel, p, cfg, any_hit, stats=True)
-            for k, v in c.items():
-                sums[k] = sums.get(k, 0) + int(dr.sum(dr.uint64_array_t(type(v))(v))[0])
-            it = np.array(c["iterations"], np.float64)
-            groups = it[:len(it) // width * width].reshape(-1, width)
-            busy, slots = busy + groups.sum(), slots + groups.max(axis=1).sum() * width
-        n = sum(len(p[4]) for p in prepared)
-        counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
-        if not cfg.persistent and slots:
-            # Loop iterations of each ray over those of the slowest ray of its SIMD packet
-            # (LLVM: 16 lanes) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
-            counters["simd_efficiency_estimate"] = busy / slots
-    return median_ms(samples), hits, counters
+    return median_ms(samples), [inter.hits(p, r, any_hit) for p, r in zip(prepared, raw)]
 
 
-def _time_mitsuba(scene, batches, any_hit, coherent, opts):
-    fn = (lambda b: mitsuba_any(scene, b, coherent)) if any_hit else \
-         (lambda b: mitsuba_closest(scene, b, coherent))
-    samples, results = [], None
-    for rep in range(opts.warmup + opts.repeats):
-        total, results = 0.0, []
-        for b in batches:
-            out, ms = kernel_ms(fn, b)
-            total += ms
-            results.append(out)
-        if rep >= opts.warmup:
-            samples.append(total)
-    return median_ms(samples), results
+def work_counters(inter, batches, any_hit: bool) -> dict:
+    """Per-ray averages of the kernel's work counters over ``batches`` (one more, untimed
+    launch with the counters compiled in), and the SIMD efficiency estimate."""
+    sums, busy, slots, n = {}, 0.0, 0.0, 0
+    width = 32 if dk.backend().name == "cuda" else 16
+    for b in batches:
+        p = inter.prepare(b)
+        c = inter.counters(p, any_hit)
+        for k, v in c.items():
+            sums[k] = sums.get(k, 0) + int(dr.sum(dr.uint64_array_t(type(v))(v))[0])
+        it = np.array(c["iterations"], np.float64)
+        groups = it[:len(it) // width * width].reshape(-1, width)
+        busy, slots = busy + groups.sum(), slots + groups.max(axis=1).sum() * width
+        n += len(b)
+    counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
+    if not inter.cfg.persistent and slots:
+        # Loop iterations of each ray over those of the slowest ray of its SIMD packet
+        # (LLVM: 16 lanes) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
+        counters["simd_efficiency_estimate"] = busy / slots
+    return counters
 
 
 @dataclass
 class SceneSetup:
-    """What every configuration of a scene shares: triangles, tree, packed buffers and the
-    ray batches (made once per scene and options; secondary rays from the baseline
-    kernel's primary hits)."""
-    scene: object
-    soup: object
-    bvh: object
-    build_seconds: float
-    scene_box: tuple
+    """What every configuration of a scene shares: the prepared scene (triangles, tree,
+    packed buffers) and the ray batches (made once per scene and options; secondary rays
+    from the baseline kernel's primary hits)."""
+    data: object
     ao_radius: float
+    resolution: tuple
     sets: dict
-    accels: dict = field(default_factory=dict)
 
     def accel_for(self, cfg):
-        key = (cfg.layout, cfg.stack_size)
-        if key not in self.accels:
-            self.accels[key] = dk.pack(self.bvh, layout=cfg.layout, stack_size=cfg.stack_size)
-        check_accel(self.accels[key], cfg)
-        return self.accels[key]
+        return self.data.accel(cfg)
 
 
 _setups = {}
@@ -160,32 +137,28 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
         _setups.pop(next(iter(_setups)))
     progress.stage(f"{ref.name}: loading scene")
     scene = load_scene(ref.xml_path)
-    soup = scene_triangles(scene, skip_unsupported=opts.skip_unsupported,
-                           drop_nonfinite=opts.drop_nonfinite)
-    progress.stage(f"{ref.name}: building BVH ({opts.builder}, {soup.n_triangles:,} triangles)",
-                   total=soup.n_triangles)
-    t0 = time.perf_counter()
-    bvh = dk.build(soup.vertices, soup.faces, builder=opts.builder, progress=progress.build,
-                   drop_nonfinite=opts.drop_nonfinite)
-    build_seconds = bvh.build_seconds if bvh.cached else time.perf_counter() - t0   # cached: the original build's
-    scene_box = finite_box(soup.vertices)
-    diag = float(np.linalg.norm(scene_box[1] - scene_box[0]))
-    ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * diag
-    setup = SceneSetup(scene, soup, bvh, build_seconds, scene_box, ao_radius, {})
+    built = []
 
-    width, height = opts.resolution or scene.sensors()[0].film().crop_size()
-    check_trace_memory(width * height)
+    def on_build(label, done, total):
+        if not built:
+            progress.stage(f"{ref.name}: {label}", total=total)
+            built.append(True)
+        progress.build(done, total)
+    data = prepared_scene(scene, builder=opts.builder, skip_unsupported=opts.skip_unsupported,
+                          drop_nonfinite=opts.drop_nonfinite, progress=on_build)
+    ao_radius = opts.ao_radius or getattr(ref, "ao_radius", None) or DEFAULT_AO_FRACTION * data.diagonal
+    resolution = tuple(opts.resolution or film_resolution(scene))
+    check_trace_memory(resolution[0] * resolution[1])
     prim, pixels = primary_rays(scene, opts.resolution)
-    base = dk.TraversalConfig()
-    prim_hits = dk.trace(setup.accel_for(base), prim, base).numpy()
-    setup.sets["primary"] = [prim]
+    prim_hits = TravlabIntersector(data, dk.TraversalConfig()).trace(prim)
+    setup = SceneSetup(data, ao_radius, resolution, {"primary": [prim]})
     if {"ao", "diffuse"} & set(opts.ray_types):
         progress.stage(f"{ref.name}: generating secondary rays")
         n_secondary = int(prim_hits["hit"].sum()) * opts.spp2
         n_types = len({"ao", "diffuse"} & set(opts.ray_types))
         check_trace_memory(min(opts.batch_size, n_secondary), stats=opts.stats,
                            extra_bytes=32 * n_secondary * n_types)
-        setup.sets.update(_secondary_sets(soup, prim, pixels, prim_hits, scene_box, opts, ao_radius))
+        setup.sets.update(_secondary_sets(data, prim, pixels, prim_hits, opts, ao_radius))
     _setups[key] = setup
     return setup
 
@@ -197,35 +170,28 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
     progress = progress or _NullProgress()
     configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
     setup = prepare_scene(ref, opts, progress)
-    scene, soup, bvh, sets = setup.scene, setup.soup, setup.bvh, setup.sets
-    accel_for, ao_radius, build_seconds = setup.accel_for, setup.ao_radius, setup.build_seconds
+    data, sets, ao_radius = setup.data, setup.sets, setup.ao_radius
 
     rows = [] if rows is None else rows
-    common = {"scene": ref.name, "triangles": soup.n_triangles, "builder": opts.builder,
-              "build_seconds": build_seconds,
-              "bvh": bvh.stats(), "resolution": list(opts.resolution or
-                                                     scene.sensors()[0].film().crop_size()),
-              "skipped_shapes": soup.skipped, "nonfinite_shapes": soup.nonfinite}
+    common = {"scene": ref.name, "triangles": data.soup.n_triangles, "builder": opts.builder,
+              "build_seconds": data.build_seconds, "bvh": data.bvh.stats(),
+              "resolution": list(setup.resolution),
+              "skipped_shapes": data.soup.skipped, "nonfinite_shapes": data.soup.nonfinite}
     for ray_type in opts.ray_types:
         batches = sets[ray_type]
         n_rays = sum(len(b) for b in batches)
         any_hit = ray_type == "ao"
-        mi_ms, mi_out, mi_np = 0.0, [], []
+        mi_ms, mi_hits = 0.0, []
         if opts.mitsuba:
             progress.stage(f"{ref.name} {ray_type}: Mitsuba ({n_rays:,} rays)")
-            mi_ms, mi_out = _time_mitsuba(soup.scene, batches, any_hit, ray_type == "primary", opts)
-        for out in mi_out:
-            if any_hit:
-                mi_np.append({"hit": np.array(out)})
-            else:
-                t, shape, prim_index, valid = out
-                gid = dr.select(valid, soup.global_ids(shape, prim_index), 0xFFFFFFFF)
-                mi_np.append({"hit": np.array(valid), "tri": np.array(gid), "t": np.array(t)})
+            mi_ms, mi_hits = time_intersector(MitsubaIntersector(data, coherent=ray_type == "primary"),
+                                              batches, any_hit, opts)
         for name, cfg in configs:
             progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
             try:
-                accel = accel_for(cfg)
-                ms, hits, counters = _time_ours(accel, batches, cfg, any_hit, opts)
+                ours = TravlabIntersector(data, cfg)
+                ms, hits = time_intersector(ours, batches, any_hit, opts)
+                counters = work_counters(ours, batches, any_hit) if opts.stats else None
             except Exception as e:        # a failing config is reported; the others go on
                 progress.stage(f"{ref.name} {ray_type}: travlab {name} FAILED: {e}")
                 rows.append({**common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
@@ -236,7 +202,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                              "max_rel_t_error": None})
                 continue
             agree = Agreement()
-            for h, m in zip(hits, mi_np):
+            for h, m in zip(hits, mi_hits):
                 if any_hit:
                     agree.add_any(h["hit"], m["hit"])
                 else:
@@ -254,9 +220,9 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                 "mitsuba_hits": agree.mitsuba_hits if opts.mitsuba else None,
                 "ao_radius": ao_radius if ray_type == "ao" else None,
                 "batches": len(batches), "sorted": opts.sort and ray_type != "primary",
-                "bytes_per_triangle": accel.bytes_per_triangle(),
-                "layout_bytes": accel.bytes,
-                "wide_bvh": accel.wide.stats() if cfg.layout == "cwbvh8" else None,
+                "bytes_per_triangle": ours.accel.bytes_per_triangle(),
+                "layout_bytes": ours.accel.bytes,
+                "wide_bvh": ours.accel.wide.stats() if cfg.layout == "cwbvh8" else None,
                 "stats": counters,
             })
     return rows

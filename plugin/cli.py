@@ -7,35 +7,7 @@ import dataclasses
 import datetime
 import sys
 
-RAY_TYPES = ("primary", "ao", "diffuse")
-
-
-def _resolution(text: str):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-        if w > 0 and h > 0:
-            return w, h
-    except ValueError:
-        pass
-    raise argparse.ArgumentTypeError(f"--res {text!r}: expected WIDTHxHEIGHT, e.g. 1024x768")
-
-
-def _ray_types(text: str):
-    items = tuple(x.strip() for x in text.split(",") if x.strip())
-    bad = [x for x in items if x not in RAY_TYPES]
-    if bad or not items:
-        raise argparse.ArgumentTypeError(f"--rays {text!r}: valid ray types are {', '.join(RAY_TYPES)}")
-    return items
-
-
-def _positive_int(text: str):
-    try:
-        v = int(text)
-        if v > 0:
-            return v
-    except ValueError:
-        pass
-    raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+from .cli_args import RAY_TYPES, add_flag_options, flag_overrides, positive_int, ray_types, resolution
 
 
 def parser() -> argparse.ArgumentParser:
@@ -47,19 +19,19 @@ def parser() -> argparse.ArgumentParser:
                        "compare hits and MRays/s")
     b.add_argument("scenes", nargs="*", metavar="SCENE",
                    help="scene XML, folder or known name (default: the built-in scene)")
-    b.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
+    b.add_argument("--rays", type=ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
     b.add_argument("--configs", default="baseline,auto",
                    help="comma-separated configs: PRESET[:flag=value...], presets baseline, tesla, "
                         "fermi, kepler and auto (the tuned or default best of this backend); "
                         "e.g. kepler,kepler:int_minmax=false (default: baseline,auto)")
     b.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
-    b.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
-    b.add_argument("--spp2", type=_positive_int, default=32, help="secondary rays per primary hit")
-    b.add_argument("--repeats", type=_positive_int, default=None,
+    b.add_argument("--res", type=resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
+    b.add_argument("--spp2", type=positive_int, default=32, help="secondary rays per primary hit")
+    b.add_argument("--repeats", type=positive_int, default=None,
                    help="timed runs per measurement (default 3 on llvm, 10 on cuda)")
     b.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 / 2)")
     b.add_argument("--no-sort", action="store_true", help="do not sort secondary rays")
-    b.add_argument("--batch", type=_positive_int, default=1 << 20, help="secondary rays per batch")
+    b.add_argument("--batch", type=positive_int, default=1 << 20, help="secondary rays per batch")
     b.add_argument("--builder", default="sah",
                    help="BVH builder(s), comma-separated: sah, sweep, sbvh (each scene is run once per builder)")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
@@ -71,19 +43,16 @@ def parser() -> argparse.ArgumentParser:
                    help="ablation: add BASE and every single-flag change of it to --configs "
                         "(Table 2 for today's hardware)")
     b.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    from drjit_kernels.config import FIELDS
-    for name in FIELDS:
-        b.add_argument(f"--{name.replace('_', '-')}", dest=f"flag_{name}", default=None,
-                       metavar="VALUE", help=f"override TraversalConfig.{name} for every config")
+    add_flag_options(b, "every config")
 
     tn = sub.add_parser("tune", help="search the flag space on this backend and device; "
                         "store the best configuration for the 'auto' preset")
     tn.add_argument("scenes", nargs="*", metavar="SCENE", help="scenes to tune on (default: built-in)")
-    tn.add_argument("--rays", type=_ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
+    tn.add_argument("--rays", type=ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
     tn.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
-    tn.add_argument("--res", type=_resolution, default=(256, 192), help="WIDTHxHEIGHT (default 256x192)")
-    tn.add_argument("--spp2", type=_positive_int, default=8, help="secondary rays per primary hit")
-    tn.add_argument("--repeats", type=_positive_int, default=None, help="timed runs per measurement")
+    tn.add_argument("--res", type=resolution, default=(256, 192), help="WIDTHxHEIGHT (default 256x192)")
+    tn.add_argument("--spp2", type=positive_int, default=8, help="secondary rays per primary hit")
+    tn.add_argument("--repeats", type=positive_int, default=None, help="timed runs per measurement")
     tn.add_argument("--json", metavar="PATH", help="also write every measurement as JSON")
 
     sub.add_parser("scenes", help="list the scenes travlab knows")
@@ -115,9 +84,8 @@ def cmd_bench(args, console):
 
     variant = plugin.use_variant(args.variant)
     cuda = variant.startswith("cuda")
-    from drjit_kernels.config import FIELDS, parse_config_spec, parse_value
-    overrides = {name: parse_value(name, getattr(args, f"flag_{name}")) for name in FIELDS
-                 if getattr(args, f"flag_{name}") is not None}
+    from drjit_kernels.config import parse_config_spec
+    overrides = flag_overrides(args)
     configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
     if args.ablate:
         from drjit_kernels.config import ablation_specs

@@ -37,9 +37,6 @@ Register with ``import plugin`` (active variant) and ``plugin.register()`` after
 
 from __future__ import annotations
 
-import inspect
-from collections import OrderedDict
-from dataclasses import dataclass, field
 
 import drjit as dr
 import mitsuba as mi
@@ -49,11 +46,11 @@ import drjit_kernels as dk
 from drjit_kernels.build import BUILDERS
 from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
 from drjit_kernels.rays.morton import morton_pixel_order
-from drjit_kernels.rays.secondary import (BATCH_SIZE, DEFAULT_AO_FRACTION, secondary_rays,
-                                          sorted_batches)
+from drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
 
-from .mitsuba_trace import mitsuba_any, mitsuba_closest
-from .scene_triangles import finite_box, scene_triangles
+from .intersectors import MitsubaIntersector, TravlabIntersector
+from .pipeline import prepared_scene
+from .primary_rays import camera_rays
 
 NAME = "traversal"
 RAY_TYPES = ("primary", "ao", "diffuse")
@@ -61,8 +58,6 @@ AOVS = ("t", "triangle_id")
 STATS_AOVS = ("inner_nodes", "leaves", "triangle_tests", "iterations")
 #: Mitsuba's default ray length, the "unbounded" length of diffuse rays for both intersectors.
 UNBOUNDED = 3.4028234663852886e38
-#: scenes whose triangles and packed BVH stay cached (least recently used dropped first).
-MAX_CACHED_SCENES = 4
 
 
 def channel_names(stats: bool = False) -> tuple:
@@ -169,131 +164,25 @@ def parse_properties(props) -> dict:
     return out
 
 
-# -- per-scene data: triangles and packed BVHs, built once ---------------------------------
+# -- the intersectors' hits as the integrator uses them --------------------------------
 
-@dataclass
-class SceneData:
-    """What the integrator keeps per scene: its triangles, normals and packed BVHs."""
-    soup: object
-    normals: np.ndarray                    # (M, 3) float64 unit geometric normals
-    box: tuple                             # (lo, hi) float64
-    bvh: object = None
-    accels: dict = field(default_factory=dict)
-
-    @property
-    def diagonal(self) -> float:
-        return float(np.linalg.norm(self.box[1] - self.box[0]))
-
-    def accel(self, cfg: TraversalConfig):
-        key = (cfg.layout, cfg.stack_size)
-        if key not in self.accels:
-            self.accels[key] = dk.pack(self.bvh, layout=cfg.layout, stack_size=cfg.stack_size)
-        return self.accels[key]
+def _closest(inter, rays, stats: bool):
+    """(hit, t, triangle id or -1, per-ray counters or None) as numpy."""
+    prepared = inter.prepare(rays)
+    h = inter.hits(prepared, inter.launch(prepared, False), False)
+    tri = np.where(h["hit"], h["tri"].astype(np.int64), -1)
+    return h["hit"], h["t"], tri, _counters(inter, prepared, False) if stats else None
 
 
-_SCENES: OrderedDict = OrderedDict()
+def _occluded(inter, rays, stats: bool):
+    prepared = inter.prepare(rays)
+    h = inter.hits(prepared, inter.launch(prepared, True), True)
+    return h["hit"], _counters(inter, prepared, True) if stats else None
 
 
-def _fingerprint(scene) -> tuple:
-    """Identifies a live scene and its geometry cheaply: object id, shapes, their sizes, bounds.
-
-    mi.Scene cannot be weakly referenced; the id alone could be reused by a later scene.
-    """
-    bbox = scene.bbox()
-    return (id(scene), mi.variant(),
-            tuple(sorted((s.id(), type(s).__name__, int(s.primitive_count())) for s in scene.shapes())),
-            tuple(bbox.min), tuple(bbox.max))
-
-
-def scene_data(scene, skip_unsupported: bool = False, progress=None, builder: str = "sah",
-               drop_nonfinite: bool = False) -> SceneData:
-    """Triangles and BVH of ``scene``, cached per scene object (and by dk.build on disk)."""
-    key = (_fingerprint(scene), skip_unsupported, builder, drop_nonfinite)
-    if key in _SCENES:
-        _SCENES.move_to_end(key)
-        return _SCENES[key]
-    soup = scene_triangles(scene, skip_unsupported=skip_unsupported, drop_nonfinite=drop_nonfinite)
-    v = soup.vertices.astype(np.float64)
-    f = soup.faces.astype(np.int64)
-    with np.errstate(invalid="ignore"):
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) if len(f) else np.zeros((0, 3))
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    box = finite_box(v)
-    data = SceneData(soup=soup, normals=n, box=box)
-    if soup.n_triangles:
-        cb = (lambda done, total: progress("building BVH", done, total)) if progress else None
-        data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb,
-                            drop_nonfinite=drop_nonfinite)
-    _SCENES[key] = data
-    while len(_SCENES) > MAX_CACHED_SCENES:
-        _SCENES.popitem(last=False)
-    return data
-
-
-def clear_cache():
-    """Forget every cached scene (their BVHs stay in dk.build's disk cache)."""
-    _SCENES.clear()
-
-
-# -- the two intersectors on identical ray buffers ----------------------------------------
-
-def _trace_has_stats() -> bool:
-    return "stats" in inspect.signature(dk.trace).parameters
-
-
-class _Kernels:
-    """travlab's kernels; per-ray statistics (numpy) when asked."""
-
-    def __init__(self, data: SceneData, cfg: TraversalConfig, stats: bool):
-        self.data, self.cfg, self.stats = data, cfg, stats
-        if stats and not _trace_has_stats():
-            raise RuntimeError(f"{NAME} integrator: stats=true needs kernel statistics "
-                               "(drjit_kernels.trace(..., stats=True)), which this version of "
-                               "drjit_kernels does not provide")
-        self.accel = data.accel(cfg) if data.bvh is not None else None
-
-    def _trace(self, rays, any_hit):
-        n = len(rays)
-        if self.accel is None:
-            stats = {k: np.zeros(n, np.uint32) for k in STATS_AOVS} if self.stats else None
-            return np.zeros(n, bool), np.zeros(n, np.float32), np.full(n, -1, np.int64), stats
-        kw = {"stats": True} if self.stats else {}
-        hits = dk.trace(self.accel, rays, self.cfg, any_hit=any_hit, **kw)
-        h = hits.numpy()
-        stats = None
-        if self.stats:
-            missing = [k for k in STATS_AOVS if k not in (hits.stats or {})]
-            if missing:
-                raise RuntimeError(f"{NAME} integrator: drjit_kernels.trace(stats=True) returned no "
-                                   f"counter(s) {', '.join(missing)}")
-            stats = {k: np.array(hits.stats[k]) for k in STATS_AOVS}
-        tri = np.where(h["hit"], h["tri"].astype(np.int64), -1)
-        return h["hit"], h["t"], tri, stats
-
-    def closest(self, rays):
-        return self._trace(rays, False)
-
-    def occluded(self, rays):
-        hit, _, _, stats = self._trace(rays, True)
-        return hit, stats
-
-
-class _Mitsuba:
-    """Mitsuba's intersector (Embree / OptiX) on the same rays, hits mapped to global ids."""
-
-    def __init__(self, data: SceneData):
-        self.data = data
-
-    def closest(self, rays):
-        soup = self.data.soup
-        t, shape, prim, valid = mitsuba_closest(soup.scene, rays, coherent=False)
-        hit = np.array(valid)
-        tri = np.where(hit, np.array(soup.global_ids(shape, prim)).astype(np.int64), -1) if \
-            soup.n_triangles else np.full(len(hit), -1, np.int64)
-        return hit, np.where(hit, np.array(t), np.float32(np.inf)), tri, None
-
-    def occluded(self, rays):
-        return np.array(mitsuba_any(self.data.soup.scene, rays)), None
+def _counters(inter, prepared, any_hit: bool) -> dict:
+    c = inter.counters(prepared, any_hit)
+    return {k: np.array(c[k]) for k in STATS_AOVS}
 
 
 # -- rendering ----------------------------------------------------------------------------
@@ -312,19 +201,6 @@ def _jitter(s: int, seed: int) -> tuple:
     g = 1.32471795724474602596
     shift = (seed * 0.6180339887498949) % 1.0
     return (0.5 + s / g + shift) % 1.0, (0.5 + s / (g * g) + shift) % 1.0
-
-
-def camera_rays(sensor, width: int, height: int, order: np.ndarray, offset=(0.5, 0.5)):
-    """(Rays, o, d) of one ray per pixel in ``order``, at sub-pixel ``offset``; tmin = 0,
-    tmax = the sensor's far clip, as Mitsuba's own camera rays."""
-    idx = mi.UInt32(order)
-    pos = mi.Point2f(mi.Float(idx % width) + offset[0], mi.Float(idx // width) + offset[1])
-    ray, _ = sensor.sample_ray(0.0, 0.5, pos / mi.ScalarPoint2f(width, height), mi.Point2f(0.5))
-    n = len(order)
-    o = np.broadcast_to(np.array(ray.o, np.float64).reshape(3, -1).T, (n, 3)).copy()
-    d = np.broadcast_to(np.array(ray.d, np.float64).reshape(3, -1).T, (n, 3)).copy()
-    maxt = np.broadcast_to(np.array(ray.maxt, np.float32), (n,))
-    return dk.Rays.from_numpy(o, d, 0.0, maxt), o, d
 
 
 class _NoProgress:
@@ -411,8 +287,9 @@ def _make_class():
                 sensor = scene.sensors()[sensor]
             _sync_backend()
             progress = self.progress or _NoProgress()
-            data = scene_data(scene, self.skip_unsupported, progress, self.builder, self.drop_nonfinite)
-            inter = _Mitsuba(data) if self.reference else _Kernels(data, self.config, self.stats)
+            data = prepared_scene(scene, builder=self.builder, skip_unsupported=self.skip_unsupported,
+                                  drop_nonfinite=self.drop_nonfinite, progress=progress)
+            inter = MitsubaIntersector(data) if self.reference else TravlabIntersector(data, self.config)
             film = sensor.film()
             w, h = (int(x) for x in film.crop_size())
             npx = w * h
@@ -432,8 +309,9 @@ def _make_class():
             done = 0
             for s in range(spp):
                 progress(f"{self.rays} rays", done, total)
-                rays, o, d = camera_rays(sensor, w, h, order.astype(np.uint32), _jitter(s, seed))
-                hit, t, tri, st = inter.closest(rays)
+                rays = camera_rays(sensor, w, h, order.astype(np.uint32), _jitter(s, seed))
+                o, d = (x.astype(np.float64) for x in rays.to_numpy()[:2])
+                hit, t, tri, st = _closest(inter, rays, self.stats)
                 n_primary += npx
                 done += npx
                 if s == 0:
@@ -444,7 +322,7 @@ def _make_class():
                     stats[k][order] += a
                 hi = np.flatnonzero(hit)
                 if self.rays == "primary":
-                    value[order[hi]] += np.abs(np.sum(data.normals[tri[hi]] * d[hi], axis=1))
+                    value[order[hi]] += np.abs(np.sum(data.unit_normals[tri[hi]] * d[hi], axis=1))
                     continue
                 film_pixel = (order // w + oy) * fw + order % w + ox
                 keys = (film_pixel.astype(np.uint64) + np.uint64(fw * fh) * np.uint64(s + spp * seed)) \
@@ -453,15 +331,16 @@ def _make_class():
                 for start in range(0, len(hi), chunk):
                     sel = hi[start:start + chunk]
                     p = o[sel] + d[sel] * t[sel, None].astype(np.float64)
-                    so, sd, src = secondary_rays(p, data.normals[tri[sel]], d[sel], keys[sel],
-                                                 self.samples, *data.box)
+                    so, sd, src = data.secondary_rays(p, tri[sel], d[sel], keys[sel], self.samples)
                     idx = sorted_batches(so, sd, *data.box, batch_size=len(so), sort=self.sort)[0]
                     owner = order[sel[src[idx]]]
                     if self.rays == "ao":
-                        blocked, st2 = inter.occluded(dk.Rays.from_numpy(so[idx], sd[idx], 0.0, ao_radius))
+                        blocked, st2 = _occluded(inter, dk.Rays.from_numpy(so[idx], sd[idx], 0.0, ao_radius),
+                                                 self.stats)
                         free = ~blocked
                     else:
-                        hit2, t2, _, st2 = inter.closest(dk.Rays.from_numpy(so[idx], sd[idx], 0.0, UNBOUNDED))
+                        hit2, t2, _, st2 = _closest(inter, dk.Rays.from_numpy(so[idx], sd[idx], 0.0, UNBOUNDED),
+                                                    self.stats)
                         free = np.where(hit2, -np.expm1(-np.where(hit2, t2, 0.0) / ao_radius), 1.0)
                     value += np.bincount(owner, weights=free, minlength=npx) / self.samples
                     for k, a in (st2 or {}).items():
@@ -474,7 +353,7 @@ def _make_class():
             self.last_render = {"primary_rays": n_primary, "secondary_rays": n_secondary,
                                 "ao_radius": ao_radius if self.rays != "primary" else None,
                                 "triangles": data.soup.n_triangles, "spp": spp,
-                                "build_seconds": getattr(data.bvh, "build_seconds", 0.0),
+                                "build_seconds": data.build_seconds,
                                 "skipped_shapes": list(data.soup.skipped)}
             out = {"value": value / spp, "alpha": alpha / spp, "t": t0, "triangle_id": tri0}
             out.update({k: v / spp for k, v in stats.items()})

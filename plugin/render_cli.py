@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-RAY_TYPES = ("primary", "ao", "diffuse")
+from .cli_args import RAY_TYPES
 #: the traversal-cost measure of the heat map.
 HEATMAP_LABEL = "inner nodes + triangle tests per pixel"
 #: the top of the CIEDE2000 map's colour scale.
@@ -25,9 +25,7 @@ DIFF_VMAX = 10.0
 
 def add_parser(subparsers):
     """Add the ``render`` subcommand to the ``travlab`` command line."""
-    from drjit_kernels.config import FIELDS
-
-    from .cli import _positive_int, _resolution
+    from .cli_args import add_flag_options, positive_int, resolution
 
     r = subparsers.add_parser(
         "render", help="render primary/AO/diffuse images with the traversal integrator "
@@ -41,12 +39,12 @@ def add_parser(subparsers):
     r.add_argument("--config", default=None,
                    help="traversal preset (baseline, tesla, fermi, kepler), optionally "
                    "PRESET:flag=value... (default: the scene's traversal integrator's, else baseline)")
-    r.add_argument("--spp", type=_positive_int, default=None,
+    r.add_argument("--spp", type=positive_int, default=None,
                    help="camera samples per pixel (default: the sensor's sampler's sample_count)")
-    r.add_argument("--samples", type=_positive_int, default=None,
+    r.add_argument("--samples", type=positive_int, default=None,
                    help="AO / diffuse rays per camera sample (default: the scene's traversal "
                    "integrator's, else 32)")
-    r.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
+    r.add_argument("--res", type=resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
     r.add_argument("--ao-radius", type=float, default=None,
                    help="AO ray length (default: the scene's traversal integrator's, else the scene "
                    "manifest's, else 5%% of the scene diagonal)")
@@ -67,9 +65,7 @@ def add_parser(subparsers):
                    help="leave triangles with NaN/inf vertices out of travlab's tree (default: an error)")
     r.add_argument("--skip-unsupported", action="store_true",
                    help="leave non-mesh shapes out of both intersectors instead of failing")
-    for name in FIELDS:
-        r.add_argument(f"--{name.replace('_', '-')}", dest=f"flag_{name}", default=None,
-                       metavar="VALUE", help=f"override TraversalConfig.{name}")
+    add_flag_options(r, "the rendered config")
     return r
 
 
@@ -100,7 +96,7 @@ def integrator_dict(args, base: dict, reference: bool, stats: bool, ao_radius) -
     """The mi.load_dict description of the integrator the arguments ask for: the ``base``
     properties (those of the scene's own traversal integrator, if any) with the command
     line's options on top."""
-    from drjit_kernels.config import FIELDS, parse_value
+    from .cli_args import flag_overrides
     d = {"type": "traversal", **base, "reference": reference, "stats": stats}
     for key in ("rays", "config", "samples"):
         if getattr(args, key) is not None:
@@ -116,10 +112,7 @@ def integrator_dict(args, base: dict, reference: bool, stats: bool, ao_radius) -
         d["builder"] = args.builder
     if ao_radius is not None:
         d["ao_radius"] = float(ao_radius)
-    for name in FIELDS:
-        value = getattr(args, f"flag_{name}", None)
-        if value is not None:
-            d[name] = parse_value(name, value)
+    d.update(flag_overrides(args))
     return d
 
 

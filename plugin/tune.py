@@ -12,15 +12,10 @@ from __future__ import annotations
 
 import math
 
-from drjit_kernels.config import CHOICES, TraversalConfig
+from drjit_kernels.config import CHOICES, TUNABLE, TraversalConfig
 from drjit_kernels.tuning import store
 
 from .bench import bench_scene
-
-#: flags the tuner varies (stack_size changes memory, not the kernel's logic). The layout
-#: comes first: postpone does not apply to cwbvh8, so a later layout step could not try it.
-TUNED = ("layout", "loop", "postpone", "persistent", "int_minmax", "node_fetch", "triangle_fetch",
-         "triangle_test")
 
 
 def _spec(flags: dict) -> str:
@@ -40,7 +35,7 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
     best_score = None
     for _ in range(passes):
         changed = False
-        for flag in TUNED:
+        for flag in TUNABLE:
             candidates = []
             for value in CHOICES[flag]:
                 trial = {**best, flag: value}

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import drjit_kernels as dk
-from drjit_kernels.build.bvh import BVH, surface_area
+from drjit_kernels.build.bvh import BVH
+from drjit_kernels.build.sah import surface_area
 from drjit_kernels.build.collapse_wide import EMPTY, INNER, LEAF, WideBVH, collapse_to_wide
 from test_build import random_soup
 

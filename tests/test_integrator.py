@@ -191,13 +191,14 @@ def test_diffuse_image_is_obscurance_of_closest_hits():
 
 
 def test_bvh_is_built_once_per_scene():
+    from plugin import pipeline
     scene = small_scene()
-    integrator.clear_cache()
+    pipeline.clear_cache()
     render(scene, rays="ao", samples=2)
-    data = integrator.scene_data(scene)
+    data = pipeline.prepared_scene(scene)
     render(scene, rays="diffuse", samples=2)
     render(scene, rays="primary", reference=True)
-    assert integrator.scene_data(scene) is data and len(integrator._SCENES) == 1
+    assert pipeline.prepared_scene(scene) is data and len(pipeline._SCENES) == 1
     assert len(data.accels) == 1
 
 

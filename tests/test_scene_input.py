@@ -128,9 +128,9 @@ def test_nonfinite_triangles_dropped_render_like_mitsuba():
     sensor = {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 5], [0, 0, 0], [0, 1, 0]),
               "film": {"type": "hdrfilm", "width": 16, "height": 12}}
     scene = mi.load_dict({"type": "scene", "bad": _mesh_with_nan(), "sensor": sensor})
-    from plugin.integrator import scene_data
+    from plugin.pipeline import prepared_scene
     with pytest.raises(SceneError, match="drop-nonfinite"):
-        scene_data(scene)
+        prepared_scene(scene)
     props = {"type": "traversal", "rays": "primary", "drop_nonfinite": True}
     ours = np.array(mi.render(scene, integrator=mi.load_dict(props)))
     ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True})))

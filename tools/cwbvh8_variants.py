@@ -50,8 +50,7 @@ def quantised_planes(word):
     return (f(word & 0xFF), f(word & 0xFF00), f((word >> 16) & 0xFF), f(word >> 24))
 
 
-def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
-                stats: bool = False, o=None):
+def visit_magic(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
     """drjit_kernels.kernels.node_cwbvh8.visit_wide_node as it was with the magic-number byte
     decode and SWAR meta decode (measured slower on the H100: see the module docstring).
 
@@ -60,9 +59,11 @@ def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
     encloses the real box, rounding being monotonic), its slab distance is
     ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
-    UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
+    UInt32, Int32 = t.UInt32, t.Int32
+    idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
+    o = ray.o if cfg.triangle_test == "watertight" else None
     n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, nearw, farw = \
-        fetch_wide_node(nodes, nodeIdx, idir, ood)
+        fetch_wide_node(nodes, nodeIdx, idir, ray.ood)
     adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256
     near = [[quantised_planes(nearw[a][h]) for h in range(2)] for a in range(3)]
     far = [[quantised_planes(farw[a][h]) for h in range(2)] for a in range(3)]
@@ -110,7 +111,8 @@ def visit_magic(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
 
 
 AUTO2 = "baseline:loop=if_if:int_minmax=true"
-#: (name, config spec, kernel patch, binary-tree build options, collapse options)
+#: (name, config spec, node step (None: the layout's own), binary-tree build options,
+#: collapse options)
 VARIANTS = [
     ("bvh2 auto", AUTO2, None, None, None),
     ("cwbvh8", WIDE, None, None, None),
@@ -168,8 +170,10 @@ def main(argv=None):
     ap.add_argument("--only", default=None, help="comma-separated variant names")
     args = ap.parse_args(argv)
     variant = plugin.use_variant(args.variant)
+    import dataclasses
+
     import drjit_kernels as dk
-    import drjit_kernels.kernels.cwbvh8 as kernel
+    from drjit_kernels.config import parse_config_spec
     from rich.console import Console
     from scenes.search import resolve
     out = Path(args.out)
@@ -182,10 +186,10 @@ def main(argv=None):
     base_opts = dict(resolution=res, spp2=args.spp2, warmup=2 if cuda else 1, repeats=10 if cuda else 3)
     with BenchProgress(console) as progress:
         for ref in map(resolve, args.scenes):
-            for k, (name, spec, patch, build_options, collapse_options) in enumerate(chosen):
+            for k, (name, spec, node_step, build_options, collapse_options) in enumerate(chosen):
                 opts = BenchOptions(configs=(spec,), mitsuba=(k == 0), **base_opts)
                 setup = prepare_scene(ref, opts, progress)
-                saved = setup.bvh, dict(setup.accels), kernel.visit_wide_node
+                saved = setup.bvh, dict(setup.accels)
                 try:
                     if build_options:
                         setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
@@ -198,8 +202,10 @@ def main(argv=None):
                                                 **collapse_options)
                         setup.accels[("cwbvh8", 64)] = pack_cwbvh8(setup.bvh, soup.vertices,
                                                                    soup.faces, wide=wide)
-                    if patch:
-                        kernel.visit_wide_node = patch
+                    if node_step:
+                        cfg = parse_config_spec(spec)
+                        setup.accels[(cfg.layout, cfg.stack_size)] = dataclasses.replace(
+                            setup.accel_for(cfg), node_step=node_step)
                     for r in bench_scene(ref, opts, progress):
                         r["variant_name"] = name
                         r["tree"] = setup.bvh.stats()
@@ -210,7 +216,7 @@ def main(argv=None):
                         ptx.write_text(kernel_ptx(setup, spec, "ao"))
                         rows[-1]["ptx"] = ptx_report(ptx)
                 finally:
-                    setup.bvh, kernel.visit_wide_node = saved[0], saved[2]
+                    setup.bvh = saved[0]
                     setup.accels.clear()
                     setup.accels.update(saved[1])
     opts = BenchOptions(configs=tuple(v[1] for v in chosen), **base_opts)

@@ -52,7 +52,6 @@ def fingerprint(variant: str) -> dict:
     v = (centres[:, None, :] + rng.normal(scale=0.3, size=(400, 3, 3))).reshape(-1, 3).astype(np.float32)
     f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
     bvh = dk.build(v, f, builder="sah", cache=False)
-    accels = {layout: dk.pack(bvh, layout=layout) for layout in ("bvh2", "cwbvh8")}
     o = (rng.random((4096, 3)) * 10).astype(np.float32)
     d = rng.normal(size=(4096, 3)).astype(np.float32)
     rays = dk.Rays.from_numpy(o, d, 0.0, 1e30)
@@ -62,11 +61,12 @@ def fingerprint(variant: str) -> dict:
             for stats in (False, True):
                 key = ",".join(f"{k}={v}" for k, v in sorted(cfg.flags().items())) + \
                       f",any_hit={any_hit},stats={stats}"
-                dk.trace(accels[cfg.layout], rays, cfg, any_hit=any_hit, stats=stats)
+                accel = dk.pack(bvh, layout=cfg.layout)     # fresh: no state from earlier configs
+                dk.trace(accel, rays, cfg, any_hit=any_hit, stats=stats)
                 dr.sync_thread()        # first call: textures and other one-off set-up
                 with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
                     dr.kernel_history()
-                    hits = dk.trace(accels[cfg.layout], rays, cfg, any_hit=any_hit, stats=stats)
+                    hits = dk.trace(accel, rays, cfg, any_hit=any_hit, stats=stats)
                     dr.eval(hits.t)
                     dr.sync_thread()
                     h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
@@ -77,20 +77,24 @@ def fingerprint(variant: str) -> dict:
     return out
 
 
-def compare(a: dict, b: dict) -> int:
-    same = diff = 0
+def compare(a: dict, b: dict, verbose: bool = False) -> int:
+    """Counts of kernels with the same hash (byte-identical), the same operation count and
+    hits (the same computation in another order), and different ones (listed)."""
+    counts = {"identical": 0, "same ops and hits": 0, "different": 0, "missing": 0}
     for key in sorted(set(a) | set(b)):
         if key not in a or key not in b:
             print(f"only in {'B' if key not in a else 'A'}: {key}")
-            diff += 1
-        elif a[key]["trace"] != b[key]["trace"] or a[key]["hits"] != b[key]["hits"]:
+            counts["missing"] += 1
+        elif a[key]["trace"] == b[key]["trace"]:
+            counts["identical"] += 1
+        elif a[key]["ops"] == b[key]["ops"] and a[key]["hits"] == b[key]["hits"]:
+            counts["same ops and hits"] += 1
+        else:
+            counts["different"] += 1
             print(f"differs: {key}: ops {a[key]['ops']} vs {b[key]['ops']}, "
                   f"hits {a[key]['hits']} vs {b[key]['hits']}")
-            diff += 1
-        else:
-            same += 1
-    print(f"{same} identical trace kernels, {diff} different")
-    return 1 if diff else 0
+    print(", ".join(f"{v} {k}" for k, v in counts.items()))
+    return 1 if counts["different"] or counts["missing"] else 0
 
 
 def main() -> int:

@@ -2,7 +2,7 @@
 
 Plain numpy arrays, one entry per node, root at index 0. A node is either inner
 (``count == 0``, two children) or a leaf (``count > 0`` triangles, listed in
-``prim_index[first:first + count]``). Device layouts (``layout_bvh2``) are made
+``prim_index[first:first + count]``). Device layouts (``layout/``) are made
 from this by ``pack``; nothing here knows about Dr.Jit.
 """
 
@@ -73,23 +73,7 @@ class BVH:
         }
 
 
-def surface_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Surface area 2(xy + yz + zx) of boxes; 0 for empty (inverted) boxes."""
-    e = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
-    return 2.0 * (e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0])
-
-
 def sah_cost(bvh: BVH, node_cost: float = 1.0, triangle_cost: float = 1.0) -> float:
-    """SAH cost of the tree under the paper's GPU cost model (node 1, triangle 1).
-
-    Sum over inner nodes of area/area(root) * node_cost plus sum over leaves of
-    area/area(root) * count * triangle_cost.
-    """
-    if bvh.n_nodes == 0:
-        return 0.0
-    area = surface_area(bvh.lo, bvh.hi)
-    root = area[0]
-    if not root > 0:
-        return float(node_cost + bvh.count.sum() * triangle_cost)
-    inner = bvh.left >= 0
-    return float((area[inner].sum() * node_cost + (area * bvh.count).sum() * triangle_cost) / root)
+    """SAH cost of the tree under the cost model (sah.SahCost; the paper's: node 1, triangle 1)."""
+    from .sah import SahCost
+    return SahCost(node_cost, triangle_cost).tree(bvh)

@@ -26,7 +26,8 @@ from time import perf_counter
 
 import numpy as np
 
-from .bvh import BVH, surface_area
+from .bvh import BVH
+from .sah import SahCost, surface_area
 
 EMPTY, INNER, LEAF = 0, 1, 2
 """``child_kind`` values."""
@@ -106,7 +107,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
                                    bvh.faces if faces is None else faces)
         levels = _levels(tree["left"], tree["right"])
         total = 2 * tree["left"].shape[0]
-        dp = _costs(tree, levels, width, max_leaf, node_cost, prim_cost, progress, total)
+        dp = _costs(tree, levels, width, max_leaf, SahCost(node_cost, prim_cost), progress, total)
         wide = _reconstruct(tree, levels, dp, width, progress, total)
         wide.sah_cost = float(node_cost + (dp["dist"][0, width] if tree["left"][0] >= 0 else dp["cost"][0, 1]))
     wide.n_triangles = int(bvh.n_triangles)
@@ -218,8 +219,8 @@ def _dedup_rows(rows: np.ndarray, max_leaf: int):
     return out, n
 
 
-def _costs(tree: dict, levels: list, width: int, max_leaf: int, node_cost: float, prim_cost: float,
-           progress, total: int) -> dict:
+def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, progress,
+           total: int) -> dict:
     """The bottom-up pass: C(n, i) and the decisions behind it, one binary level at a time.
 
     ``tris[n]`` counts the distinct triangles under n (SBVH may reference one in
@@ -245,7 +246,7 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, node_cost: float
             rows = np.where(cols < count[leaves, None],
                             refs[np.minimum(first[leaves, None] + cols, refs.shape[0] - 1)], _PAD)
             small_refs[leaves], tris[leaves] = _dedup_rows(rows, max_leaf)
-            cost[leaves, 1:] = (area[leaves] * prim_cost * tris[leaves])[:, None]
+            cost[leaves, 1:] = sah.leaf(area[leaves], tris[leaves])[:, None]
         nodes = level[left[level] >= 0]
         if nodes.size:
             l, r = left[nodes], right[nodes]
@@ -261,8 +262,8 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, node_cost: float
                 split[nodes, j] = k + 1
                 dist[nodes, j] = candidates[np.arange(nodes.size), k]
             a = area[nodes]
-            c_leaf = np.where(tris[nodes] <= max_leaf, a * prim_cost * tris[nodes], np.inf)
-            c_internal = a * node_cost + dist[nodes, width]
+            c_leaf = np.where(tris[nodes] <= max_leaf, sah.leaf(a, tris[nodes]), np.inf)
+            c_internal = sah.inner(a, dist[nodes, width])
             as_leaf[nodes] = c_leaf <= c_internal
             c = np.minimum(c_leaf, c_internal)
             cost[nodes, 1] = c

@@ -1,7 +1,7 @@
 """Spatial split BVH (SBVH) builder of Stich, Friedrich & Dietrich 2009, vectorised level by level.
 
 Each node takes the cheapest of a leaf, the best full-sweep object split
-(``build_sweep``) and, where the object split's children overlap by at
+(``sweep.SweepSplits``) and, where the object split's children overlap by at
 least ``alpha`` times the root's surface area, the best spatial split: the
 node box is cut into equal bins per axis, every reference is clipped into
 each bin it spans, and a sweep over the bin planes counts references
@@ -31,9 +31,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .binned import half_area
+from .boxes import neg_areas, running_min, sortable, unsortable
 from .bvh import BVH, MAX_DEPTH
-from .sweep import _neg_areas, _running_min, build_top_down, sortable, unsortable
+from .sah import half_area
+from .sweep import SweepSplits, object_sides
+from .top_down import build_top_down
 
 _CHUNK_CELLS = 1 << 21
 _CHUNK_REFS = 1 << 20
@@ -178,7 +180,7 @@ def _bins(x, planes, base, estimate, nb, upper: bool):
 
 
 class SpatialSplits:
-    """The spatial split search and execution that ``build_levels`` calls per level."""
+    """The spatial split search and execution SbvhSplits calls per level."""
 
     def __init__(self, vertices, faces, root_box, options):
         tri = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)]
@@ -308,13 +310,13 @@ class SpatialSplits:
 
         def sweep(boxes, empty_is_point=False):
             keys = np.concatenate([sortable(boxes[:3, :-1]), sortable(-boxes[3:, :-1])])
-            prefix, suffix = _running_min(keys.reshape(6, nb, m), m >= 32)
+            prefix, suffix = running_min(keys.reshape(6, nb, m), m >= 32)
             if empty_is_point:
                 prefix, suffix = _clamp_empty(prefix[:, :-1]), _clamp_empty(suffix[:, 1:])
             else:
                 prefix, suffix = prefix[:, :-1], suffix[:, 1:]
             with np.errstate(invalid="ignore", over="ignore"):
-                c = _neg_areas(prefix, np.float64) * n_left + _neg_areas(suffix, np.float64) * n_right
+                c = neg_areas(prefix, np.float64) * n_left + neg_areas(suffix, np.float64) * n_right
             c[bad] = np.inf
             return c
 
@@ -466,6 +468,41 @@ class SpatialSplits:
         return st[keep], lp[:, keep], rp[:, keep]
 
 
+class SbvhSplits(SweepSplits):
+    """Each node's cheaper of the best object split (SweepSplits) and the best spatial
+    split (SpatialSplits); the children of spatial splits are sorted anew."""
+    clips = True
+
+    def __init__(self, spatial: SpatialSplits):
+        self.spatial = spatial
+
+    def find(self, level_index, level, limit):
+        best, plan = super().find(level_index, level, limit)
+        s_cost, plan["spatial"] = self.spatial.find(level_index, level.ids, level.box, level.seg, level.off,
+                                                    level.cnt, level.node_box, plan["lbox"], plan["rbox"],
+                                                    best, limit, active=level.cnt > 1)
+        plan["use_spatial"] = s_cost < best
+        return np.minimum(best, s_cost), plan
+
+    def sides(self, plan, split, level):
+        use = plan["use_spatial"] & split
+        pieces = None
+        if use.any():
+            s_side, pieces, failed = self.spatial.perform(plan["spatial"], use, level.ids, level.box,
+                                                          level.seg, level.off, level.cnt)
+            use &= ~failed        # those take their object split
+        side = object_sides(self.order, level.seg, level.off, split & ~use, plan["axis"], plan["n_left"],
+                             level.ids.shape[0])
+        if use.any():
+            refs = use[level.seg]
+            side[refs] = s_side[refs]
+        plan["resort"] = use[split]
+        return side, pieces
+
+    def resorted(self, plan, inner):
+        return plan["resort"]
+
+
 def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH, node_cost: float = 1.0,
                triangle_cost: float = 1.0, alpha: float = 1e-5, spatial_bins: int = 128,
                min_spatial_bins: int = 8, slabs_per_ref: float = 3.0, max_spatial_depth: int = 48,
@@ -491,5 +528,7 @@ def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_
     if options["spatial_bins"] < 2 or options["min_spatial_bins"] < 2 or not options["slabs_per_ref"] > 1:
         raise ValueError(f"build_sbvh needs spatial_bins >= 2, min_spatial_bins >= 2 and slabs_per_ref > 1, "
                          f"got {options}")
-    return build_top_down("sbvh", vertices, faces, options, progress,
-                          lambda root: SpatialSplits(vertices, faces, root, options))
+    def make_finder(ids, box):
+        root = np.concatenate([box[:3].min(axis=1), box[3:].max(axis=1)])
+        return SbvhSplits(SpatialSplits(vertices, faces, root, options))
+    return build_top_down("sbvh", vertices, faces, options, make_finder, progress)

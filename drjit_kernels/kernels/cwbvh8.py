@@ -20,32 +20,21 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from .lane_state import finish_and_fetch, output_buffers, results
-from ..layout.cwbvh8 import ROOT_GROUP
-from .persistent import first_rays
+from .lane_state import begin, refill, results
+from .node_cwbvh8 import new_stack, pop, push, start, visit_wide_node
 from .syntax import syntax
-from .triangle import intersect_record
-from .node_cwbvh8 import ray_octant_inverse, visit_wide_node
+from .triangle import intersect_record, record_buffer
 
 #: node groups with no inner child left have bits <= this.
 NO_INNER = 0x00FFFFFF
-
-
-def start_wide(valid, lanes: int):
-    """(nodeBase, nodeBits, triBase, triBits, stackPtr, busy) of lanes starting at the root;
-    invalid rays start with nothing to do."""
-    UInt32 = backend().UInt32
-    zero = dr.zeros(UInt32, lanes)
-    return (zero, dr.select(valid, UInt32(ROOT_GROUP), 0), dr.zeros(UInt32, lanes),
-            dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), backend().Bool(valid))
 
 
 def highest_bit(bits):
     return 31 - dr.lzcnt(bits)
 
 
-def next_triangle(triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d, tmin, hitT,
-                  hitAddr, setup, any_hit: bool):
+def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
+                  any_hit: bool):
     """Test the triangle of the lowest bit of the triangle group (so that, as in bvh2's
     leaves, of two triangles at exactly the same distance the first in leaf order wins);
     returns the updated (triBits, nodeBits, stackPtr, hitT, hitAddr). An any-hit ray ends
@@ -54,7 +43,7 @@ def next_triangle(triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d
     bit = UInt32(dr.tzcnt(triBits))
     triBits = triBits & (triBits - 1)
     triAddr = 3 * (triBase + bit)
-    hit, tt = intersect_record(triangle_test, buf, triAddr, None, o, d, tmin, hitT, setup)
+    hit, tt = intersect_record(cfg, buf, triAddr, None, ray, hitT)
     hitT = dr.select(hit, tt, hitT)
     hitAddr = dr.select(hit, Int32(triAddr), hitAddr)
     if any_hit:
@@ -65,39 +54,25 @@ def next_triangle(triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d
 
 
 @syntax
-def trace_cwbvh8(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack_size: int,
-                 loop: str, triangle_test: str, stats: bool, lanes: int = 0):
+def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     """(hitT, hitAddr, counters), as trace_while_while: hitAddr is the float4 slot
     (3 x triangle index) of the hit triangle's record, -1 on a miss."""
     t = backend()
-    Int32, UInt32, Float = t.Int32, t.UInt32, t.Float
-    n = dr.width(rays[3])
-    persistent = lanes > 0
-    if_if = loop == "if_if"
-    L = lanes if persistent else n
-    counter = dr.zeros(UInt32, 1)
-    rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
-                                                                          triangle_test)
-    hitT = Float(tmax)
-    hitAddr = dr.full(Int32, -1, L)
-    stackBase = dr.alloc_local(UInt32, stack_size)
-    stackBits = dr.alloc_local(UInt32, stack_size)
-    nodeBase, nodeBits, triBase, triBits, stackPtr, busy = start_wide(valid, L)
-    octinv = ray_octant_inverse(idir)
-    buf = tris if triangle_test == "woop" else verts
-    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
-    nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
-    outputs = output_buffers(n, persistent, stats)
+    UInt32 = t.UInt32
+    if_if = cfg.loop == "if_if"
+    nodes, tris, verts = accel.sources(cfg)
+    buf = record_buffer(cfg, tris, verts)
+    visit = accel.node_step or visit_wide_node
+    stack = new_stack(cfg)
+    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
+    nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
 
     while alive:
-        if persistent:
+        if cfg.persistent:
             if ~busy:
-                (rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup, hitT, hitAddr,
-                 nodeBase, nodeBits, triBase, triBits, stackPtr, busy,
-                 (nInner, nLeaves, nTris, nIter)) = finish_and_fetch(
-                    rays, counter, rayIdx, hitT, hitAddr, (nInner, nLeaves, nTris, nIter),
-                    outputs, None, triangle_test, stats, start=start_wide)
-                octinv = ray_octant_inverse(idir)
+                work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
+                                                                cfg, stats)
+                nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
 
         # Next node: the highest inner-child bit of the node group.
         step = nodeBits > NO_INNER
@@ -109,44 +84,35 @@ def trace_cwbvh8(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stac
             slot = (UInt32(bit) - 24) ^ octinv
             nodeIdx = nodeBase + dr.popcnt(nodeBits & ((UInt32(1) << slot) - 1))
             if nodeBits > NO_INNER:
-                stackBase[stackPtr] = nodeBase
-                stackBits[stackPtr] = nodeBits
-                stackPtr += 1
-            nodeBase, nodeBits, triBase, triBits, leafHits = visit_wide_node(
-                nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax, stats,
-                o if conservative else None)
+                stackPtr = push(stack, stackPtr, nodeBase, nodeBits)
+            nodeBase, nodeBits, triBase, triBits, leafHits = visit(nodes, nodeIdx, ray, octinv,
+                                                                   hitT, cfg, stats)
             if stats:
-                nInner += 1
-                nLeaves += leafHits
+                count = count.add(inner_nodes=1, leaves=leafHits)
 
         # Triangles of the group: all of them (while-while) or one (if-if).
         if if_if:
             if triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d, tmin, hitT,
-                    hitAddr, setup, any_hit)
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit)
                 if stats:
-                    nTris += 1
+                    count = count.add(triangle_tests=1)
         else:
             while triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    triangle_test, buf, triBase, triBits, nodeBits, stackPtr, o, d, tmin, hitT,
-                    hitAddr, setup, any_hit)
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit)
                 if stats:
-                    nTris += 1
-                    nIter += 1
+                    count = count.add(triangle_tests=1, iterations=1)
 
         if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
-                stackPtr -= 1
-                nodeBase = stackBase[stackPtr]
-                nodeBits = stackBits[stackPtr]
+                nodeBase, nodeBits, stackPtr = pop(stack, stackPtr)
             else:
                 busy = t.Bool(False)
         if stats:
-            nIter += dr.select(step, 1, 0)
+            count = count.add(iterations=dr.select(step, 1, 0))
 
-        if not persistent:
+        if not cfg.persistent:
             alive = busy
 
-    return results(persistent, stats, hitT, hitAddr, (nInner, nLeaves, nTris, nIter), outputs)
+    return results(cfg, stats, work, hitT, hitAddr, count)

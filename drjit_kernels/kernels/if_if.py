@@ -11,68 +11,52 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from .lane_state import (ENTRYPOINT_SENTINEL, finish_and_fetch, output_buffers, results,
-                         start_traversal)
-from .persistent import first_rays
+from .lane_state import ENTRYPOINT_SENTINEL, begin, refill, results
+from .node_bvh2 import new_stack, pop, push, start, visit_node
 from .syntax import syntax
-from .node_bvh2 import visit_node
-from .triangle import test_slot
+from .triangle import intersect_slot, record_buffer
 
 
 @syntax
-def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack_size: int,
-                triangle_test: str, stats: bool, lanes: int = 0):
+def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
     """(hitT, hitAddr, counters), as trace_while_while."""
     t = backend()
-    Int32, UInt32, Float = t.Int32, t.UInt32, t.Float
-    n = dr.width(rays[3])
-    persistent = lanes > 0
-    L = lanes if persistent else n
-    counter = dr.zeros(UInt32, 1)
-    rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
-                                                                          triangle_test)
-    hitT = Float(tmax)
-    hitAddr = dr.full(Int32, -1, L)
-    stack = dr.alloc_local(Int32, stack_size)
-    nodeAddr, stackPtr = start_traversal(valid, stack, L)
-    curLeaf = dr.zeros(Int32, L)
-    triAddr = dr.zeros(Int32, L)
-    nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
-    outputs = output_buffers(n, persistent, stats)
-    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
+    Int32, UInt32 = t.Int32, t.UInt32
+    nodes, tris, verts = accel.sources(cfg)
+    buf = record_buffer(cfg, tris, verts)
+    visit = accel.node_step or visit_node
+    stack = new_stack(cfg)
+    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
+    nodeAddr, stackPtr = start(ray, stack)
+    curLeaf = dr.zeros(Int32, dr.width(alive))
+    triAddr = dr.zeros(Int32, dr.width(alive))
 
     while alive:
-        if persistent:
+        if cfg.persistent:
             if (nodeAddr == ENTRYPOINT_SENTINEL) & (curLeaf >= 0):
-                (rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup, hitT, hitAddr,
-                 nodeAddr, stackPtr, (nInner, nLeaves, nTris, nIter)) = finish_and_fetch(
-                    rays, counter, rayIdx, hitT, hitAddr, (nInner, nLeaves, nTris, nIter),
-                    outputs, stack, triangle_test, stats)
+                work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
+                                                                cfg, stats)
+                nodeAddr, stackPtr = start(ray, stack)
 
         step = (curLeaf >= 0) & (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL)
         if step:
-            near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
-                                                  int_minmax, o=o if conservative else None)
+            near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
             if neither:
-                nodeAddr = stack[stackPtr]
-                stackPtr -= 1
+                nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
                 nodeAddr = near
                 if both:
-                    stackPtr += 1
-                    stack[stackPtr] = far
+                    stackPtr = push(stack, stackPtr, far)
         enter = (curLeaf >= 0) & (nodeAddr < 0)
         if enter:
             curLeaf = nodeAddr
             triAddr = ~nodeAddr
-            nodeAddr = stack[stackPtr]
-            stackPtr -= 1
+            nodeAddr, stackPtr = pop(stack, stackPtr)
 
         inLeaf = curLeaf < 0
-        terminator = dr.zeros(t.Bool, L)
+        terminator = dr.zeros(t.Bool, dr.width(inLeaf))
         if inLeaf:
-            terminator, hit, tt = test_slot(triangle_test, tris, verts, UInt32(triAddr), o, d,
-                                            tmin, hitT, setup)
+            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT)
             if hit:
                 hitT = tt
                 hitAddr = triAddr
@@ -84,12 +68,10 @@ def trace_if_if(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool, stack
             else:
                 triAddr += 3
         if stats:
-            nInner += dr.select(step, 1, 0)
-            nLeaves += dr.select(enter, 1, 0)
-            nTris += dr.select(inLeaf & ~terminator, 1, 0)
-            nIter += 1
+            count = count.add(inner_nodes=dr.select(step, 1, 0), leaves=dr.select(enter, 1, 0),
+                              triangle_tests=dr.select(inLeaf & ~terminator, 1, 0), iterations=1)
 
-        if not persistent:
+        if not cfg.persistent:
             alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (curLeaf < 0)
 
-    return results(persistent, stats, hitT, hitAddr, (nInner, nLeaves, nTris, nIter), outputs)
+    return results(cfg, stats, work, hitT, hitAddr, count)

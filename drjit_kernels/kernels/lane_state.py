@@ -1,64 +1,127 @@
-"""What a traversal lane carries, and how a persistent lane hands in a finished ray and
-takes the next one (shared by the while-while and if-if kernels)."""
+"""What a traversal lane carries across iterations besides the layout's traversal
+variables, as named Dr.Jit structures, and how a kernel starts its lanes (``begin``) and a
+persistent lane hands in a finished ray and takes the next (``refill``).
+
+    work    Work: the ray a lane holds, the global ray counter, where finished rays go
+    ray     RayState: the ray and what the kernel precomputes for it once
+    count   Counters: per-ray work counters (compiled in with ``stats`` only)
+
+The loops replace a structure as a whole (``ray = ...``, ``count = count.add(...)``) and
+never assign one of its fields: Dr.Jit's symbolic ``if`` tracks variables by name and
+undoes in-place changes to arrays, but not a field rebound to another array, so such an
+assignment inside a conditional would take effect on every lane.
+"""
 
 from __future__ import annotations
 
 import drjit as dr
 
 from ..backend import backend
-from .persistent import load_ray
+from .persistent import load_ray, persistent_lanes, ray_constants
 
 #: bottom-of-stack marker of the 2012 kernels; never a valid node or leaf address.
 ENTRYPOINT_SENTINEL = 0x76543210
 
+COUNTERS = ("inner_nodes", "leaves", "triangle_tests", "iterations")
 
-def output_buffers(n: int, persistent: bool, stats: bool):
-    """(outT, outAddr, outStats): where persistent lanes write finished rays (size-1
-    placeholders otherwise, as Dr.Jit loop state may not be empty)."""
+
+class Struct:
+    """A Dr.Jit structure (DRJIT_STRUCT) whose fields are given by keyword; Dr.Jit
+    rebuilds it without arguments when it passes through a loop or conditional."""
+    DRJIT_STRUCT: dict = {}
+
+    def __init__(self, **values):
+        for name in self.DRJIT_STRUCT:
+            setattr(self, name, values.get(name))
+
+    def replace(self, **changes):
+        return type(self)(**{**{k: getattr(self, k) for k in self.DRJIT_STRUCT}, **changes})
+
+
+class RayState(Struct):
+    """A lane's ray: origin, direction, t interval, validity, inverse direction, origin
+    times inverse direction (the slab test's ``ood``) and the triangle test's setup."""
+    DRJIT_STRUCT = {"o": object, "d": object, "tmin": object, "tmax": object, "valid": object,
+                    "idir": object, "ood": object, "setup": object}
+
+
+class Counters(Struct):
+    """Work counters per ray: inner nodes visited, leaves entered, triangles tested, loop
+    iterations."""
+    DRJIT_STRUCT = {name: object for name in COUNTERS}
+
+    @classmethod
+    def zeros(cls, lanes: int) -> "Counters":
+        return cls(**{name: dr.zeros(backend().UInt32, lanes) for name in COUNTERS})
+
+    def add(self, **amounts) -> "Counters":
+        """The counters with ``amounts`` added (a new structure)."""
+        return self.replace(**{k: getattr(self, k) + v for k, v in amounts.items()})
+
+    def values(self) -> tuple:
+        return tuple(getattr(self, name) for name in COUNTERS)
+
+
+class Work(Struct):
+    """The ray a lane holds (``rayIdx``), the global ray counter persistent lanes draw
+    from, and the buffers they write finished rays to (size-1 placeholders otherwise:
+    loop state may not be empty)."""
+    DRJIT_STRUCT = {"rayIdx": object, "counter": object, "outT": object, "outAddr": object,
+                    "outStats": object}
+
+
+def begin(rays, cfg, stats: bool):
+    """(work, alive, ray, hitT, hitAddr, count) of a kernel's lanes before its loop.
+
+    Without persistent lanes, lane i holds ray i. With them, as many lanes as the device
+    keeps resident start with no ray (index n, an invalid ray), so that their first fetch
+    happens inside the loop like every later one (``refill``)."""
     t = backend()
-    size = n if persistent else 1
-    return (dr.zeros(t.Float, size), dr.zeros(t.Int32, size),
-            tuple(dr.zeros(t.UInt32, n if persistent and stats else 1) for _ in range(4)))
+    n = dr.width(rays[3])
+    lanes = persistent_lanes(n) if cfg.persistent else 0
+    size = n if lanes else 1
+    work = Work(counter=dr.zeros(t.UInt32, 1), outT=dr.zeros(t.Float, size),
+                outAddr=dr.zeros(t.Int32, size),
+                outStats=tuple(dr.zeros(t.UInt32, n if lanes and stats else 1) for _ in COUNTERS))
+    if lanes:
+        work.rayIdx = dr.full(t.UInt32, n, lanes)
+        ray = load_ray(rays, work.rayIdx, work.rayIdx < n, cfg.triangle_test)
+    else:
+        work.rayIdx = dr.zeros(t.UInt32, n)
+        ray = ray_constants(*rays, cfg.triangle_test)
+    L = lanes if lanes else n
+    ray = RayState(**dict(zip(RayState.DRJIT_STRUCT, ray)))
+    return (work, dr.full(t.Bool, True, L), ray, t.Float(ray.tmax), dr.full(t.Int32, -1, L),
+            Counters.zeros(L))
 
 
-def start_traversal(valid, stack, lanes: int):
-    """(nodeAddr, stackPtr) of lanes starting a ray at the root: the sentinel pushed first;
-    invalid rays start at the sentinel, i.e. finished."""
+def refill(rays, work, hitT, hitAddr, count, cfg, stats: bool):
+    """Persistent lanes: write the lane's finished ray (if it had one; its counters too
+    with ``stats``) and take the next ray from the global counter.
+
+    Returns (work, alive, ray, hitT, hitAddr, count) as ``begin``: the new ray, its hit
+    state reset, counters reset with ``stats``. The caller restarts its traversal state."""
     t = backend()
-    stackPtr = dr.zeros(t.UInt32, lanes)
-    stack[stackPtr] = dr.full(t.Int32, ENTRYPOINT_SENTINEL, lanes)
-    return dr.select(valid, t.Int32(0), ENTRYPOINT_SENTINEL), stackPtr
-
-
-def finish_and_fetch(rays, counter, rayIdx, hitT, hitAddr, counters, outputs, stack,
-                     triangle_test: str, stats: bool, start=None):
-    """Write the lane's finished ray (if it had one; its counters too with ``stats``) and
-    take the next from ``counter``.
-
-    Returns (rayIdx, alive, ray constants (8), hitT, hitAddr, traversal start state,
-    counters, reset to zero with ``stats``). The start state is ``start(valid, lanes)``,
-    by default bvh2's (nodeAddr, stackPtr) from start_traversal."""
-    t = backend()
-    n, lanes = dr.width(rays[3]), dr.width(rayIdx)
-    outT, outAddr, outStats = outputs
-    had = rayIdx < n
-    dr.scatter(outT, hitT, rayIdx, had)
-    dr.scatter(outAddr, hitAddr, rayIdx, had)
+    n, lanes = dr.width(rays[3]), dr.width(work.rayIdx)
+    had = work.rayIdx < n
+    dr.scatter(work.outT, hitT, work.rayIdx, had)
+    dr.scatter(work.outAddr, hitAddr, work.rayIdx, had)
     if stats:
-        for buf, c in zip(outStats, counters):
-            dr.scatter(buf, c, rayIdx, had)
-        counters = tuple(dr.zeros(t.UInt32, lanes) for _ in counters)
-    rayIdx = dr.scatter_inc(counter, dr.zeros(t.UInt32, lanes))
+        for buf, c in zip(work.outStats, count.values()):
+            dr.scatter(buf, c, work.rayIdx, had)
+        count = Counters.zeros(lanes)
+    rayIdx = dr.scatter_inc(work.counter, dr.zeros(t.UInt32, lanes))
     alive = rayIdx < n
-    ray = load_ray(rays, rayIdx, alive, triangle_test)
-    begin = start(ray[4], lanes) if start else start_traversal(ray[4], stack, lanes)
-    return ((rayIdx, alive) + ray + (t.Float(ray[3]), dr.full(t.Int32, -1, lanes)) + tuple(begin)
-            + (counters,))
+    ray = RayState(**dict(zip(RayState.DRJIT_STRUCT, load_ray(rays, rayIdx, alive,
+                                                              cfg.triangle_test))))
+    return (work.replace(rayIdx=rayIdx), alive, ray, t.Float(ray.tmax),
+            dr.full(t.Int32, -1, lanes), count)
 
 
-def results(persistent: bool, stats: bool, hitT, hitAddr, counters, outputs):
+def results(cfg, stats: bool, work, hitT, hitAddr, count):
     """(hitT, hitAddr, counters dict or None) a kernel returns."""
-    names = ("inner_nodes", "leaves", "triangle_tests", "iterations")
-    if persistent:
-        hitT, hitAddr, counters = outputs[0], outputs[1], outputs[2]
-    return hitT, hitAddr, dict(zip(names, counters)) if stats else None
+    if cfg.persistent:
+        hitT, hitAddr, counters = work.outT, work.outAddr, work.outStats
+    else:
+        counters = count.values()
+    return hitT, hitAddr, dict(zip(COUNTERS, counters)) if stats else None

@@ -1,5 +1,6 @@
-"""The work at an inner node: fetch it, test both child boxes, and order the children
-(the 2012 kernels' node loop body, without the stack update, which the kernels do)."""
+"""bvh2's traversal step: the stack of node addresses, and the work at an inner node
+(fetch it, test both child boxes, order the children: the 2012 kernels' node-loop body
+without the stack update, which the loops do with push/pop)."""
 
 from __future__ import annotations
 
@@ -7,20 +8,49 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.fetch import fetch4
+from .lane_state import ENTRYPOINT_SENTINEL
 from .ray_box import intersect_children
 
 
-def visit_node(nodes, nodeAddr, idir, ood, tmin, hitT, int_minmax: bool, active=True, o=None):
+def new_stack(cfg):
+    """A lane's stack of node addresses (local memory)."""
+    return dr.alloc_local(backend().Int32, cfg.stack_size)
+
+
+def start(ray, stack):
+    """(nodeAddr, stackPtr) of a lane at the root of ``ray``, the sentinel at the bottom
+    of its stack; an invalid ray starts at the sentinel, i.e. finished."""
+    t = backend()
+    stackPtr = dr.zeros(t.UInt32, dr.width(ray.valid))
+    stack[stackPtr] = dr.full(t.Int32, ENTRYPOINT_SENTINEL, dr.width(ray.valid))
+    return dr.select(ray.valid, t.Int32(0), ENTRYPOINT_SENTINEL), stackPtr
+
+
+def push(stack, stackPtr, addr):
+    """stackPtr after pushing ``addr``."""
+    stackPtr += 1
+    stack[stackPtr] = addr
+    return stackPtr
+
+
+def pop(stack, stackPtr):
+    """(nodeAddr, stackPtr): the top entry, and the pointer below it."""
+    return stack[stackPtr], stackPtr - 1
+
+
+def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
     """(near, far, both, neither): the child to go to next, the one to push when both are
-    hit, and which of the two cases holds. Given the ray origin ``o`` the box test is
-    conservative (ray_box)."""
+    hit, and which of the two cases holds. The watertight test's traversal uses the
+    conservative box test (ray_box)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
     n0 = fetch4(nodes, addr, active)
     n1 = fetch4(nodes, addr + 1, active)
     n2 = fetch4(nodes, addr + 2, active)
     n3 = fetch4(nodes, addr + 3, active)
-    c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, idir, ood, tmin, hitT, int_minmax, o)
+    o = ray.o if cfg.triangle_test == "watertight" else None
+    c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, ray.idir, ray.ood, ray.tmin, hitT,
+                                                    cfg.int_minmax, o)
     traverseChild0 = c0max >= c0min
     traverseChild1 = c1max >= c1min
     child0 = dr.reinterpret_array(Int32, n3.x)

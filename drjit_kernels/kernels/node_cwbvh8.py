@@ -1,5 +1,6 @@
-"""The work at a cwbvh8 node (Ylitie et al. 2017, Sec. 4): fetch its 80 bytes, decode the
-eight quantised child boxes, test them, and return the hit children as two groups.
+"""cwbvh8's traversal step: the stack of node groups, and the work at a node
+(Ylitie et al. 2017, Sec. 4): fetch its 80 bytes, decode the eight quantised child boxes,
+test them, and return the hit children as two groups.
 
 A group is a (base, bits) pair. The node group holds the hit inner children in bits
 24..31, at bit ``24 + (slot ^ octinv)``, so that taking the highest bit first visits the
@@ -16,8 +17,41 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.fetch import fetch4
-from ..layout.cwbvh8 import WIDTH
+from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from .ray_box import CONSERVATIVE, vmax, vmin
+
+
+def new_stack(cfg):
+    """Two stacks in step: the base and the bits of each pushed node group."""
+    UInt32 = backend().UInt32
+    return dr.alloc_local(UInt32, cfg.stack_size), dr.alloc_local(UInt32, cfg.stack_size)
+
+
+def start(ray):
+    """(nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv) of a lane at the root
+    of ``ray`` (the root as the only hit inner child); an invalid ray starts with nothing
+    to do."""
+    UInt32 = backend().UInt32
+    L = dr.width(ray.valid)
+    zero = dr.zeros(UInt32, L)
+    return (zero, dr.select(ray.valid, UInt32(ROOT_GROUP), 0), dr.zeros(UInt32, L),
+            dr.zeros(UInt32, L), dr.zeros(UInt32, L), backend().Bool(ray.valid),
+            ray_octant_inverse(ray.idir))
+
+
+def push(stack, stackPtr, nodeBase, nodeBits):
+    """stackPtr after pushing the node group (nodeBase, nodeBits)."""
+    stackBase, stackBits = stack
+    stackBase[stackPtr] = nodeBase
+    stackBits[stackPtr] = nodeBits
+    return stackPtr + 1
+
+
+def pop(stack, stackPtr):
+    """(nodeBase, nodeBits, stackPtr): the top node group, and the pointer below it."""
+    stackBase, stackBits = stack
+    stackPtr = stackPtr - 1
+    return stackBase[stackPtr], stackBits[stackPtr], stackPtr
 
 
 def ray_octant_inverse(idir):
@@ -63,8 +97,7 @@ def fetch_wide_node(nodes, nodeIdx, idir, ood) -> WideNode:
         [tuple(dr.select(neg[a], qlo[a][h], qhi[a][h]) for h in range(2)) for a in range(3)])
 
 
-def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: bool,
-                    stats: bool = False, o=None):
+def visit_wide_node(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
     """(nodeBase, nodeBits, triBase, triBits, leafHits): the hit children of node
     ``nodeIdx`` (UInt32) as a node group and a triangle group; ``leafHits`` counts the
     leaf children hit (with ``stats``, else None).
@@ -72,14 +105,16 @@ def visit_wide_node(nodes, nodeIdx, idir, ood, octinv, tmin, hitT, int_minmax: b
     Each quantised plane is ``byte * scale * idir + (p - o) * idir``, one int-to-float
     conversion and one FMA (on the H100, ptxas turns the byte extraction and conversion
     into fewer instructions than a magic-number float trick needs: results/cuda/
-    cwbvh8_variants.json, "convert" is this form). Given the ray origin ``o`` the box test
-    is conservative, as ray_box's for the watertight test: each plane ``p + q * scale`` is
+    cwbvh8_variants.json, "convert" is this form). For the watertight test the box test
+    is conservative, as ray_box's: each plane ``p + q * scale`` is
     formed in float32 (it still encloses the real box, rounding being monotonic), its slab
     distance is ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
+    idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
+    o = ray.o if cfg.triangle_test == "watertight" else None
     n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, near, far = \
-        fetch_wide_node(nodes, nodeIdx, idir, ood)
+        fetch_wide_node(nodes, nodeIdx, idir, ray.ood)
     if o is None:
         slab = lambda q, a: dr.fma(q, adj_idir[a], adj_orig[a])
     else:

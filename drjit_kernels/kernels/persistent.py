@@ -67,15 +67,3 @@ def load_ray(rays, index, active, triangle_test: str):
     valid = dr.gather(t.Bool, valid_all, index, active) & active
     d = dr.select(valid, d, t.Array3f(1.0, 1.0, 1.0))
     return ray_constants(o, d, tmin, tmax, valid, triangle_test)
-
-
-def first_rays(rays, lanes: int, triangle_test: str):
-    """(rayIdx, alive, ray_constants...) each lane starts with: ray i for lane i, or with
-    ``lanes`` > 0 persistent lanes, no ray yet (index n, an invalid ray) so that the first
-    fetch happens inside the kernel's loop like every later one."""
-    t = backend()
-    n = dr.width(rays[3])
-    if lanes > 0:
-        none = dr.full(t.UInt32, n, lanes)
-        return (none, dr.full(t.Bool, True, lanes)) + load_ray(rays, none, none < n, triangle_test)
-    return (dr.zeros(t.UInt32, n), dr.full(t.Bool, True, n)) + ray_constants(*rays, triangle_test)

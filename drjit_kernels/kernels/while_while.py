@@ -13,7 +13,7 @@ warp vote, so each lane decides for itself, and the loop runs while any lane of 
 packet (LLVM) or warp (CUDA) still walks nodes, which is what the hardware does with a
 divergent loop.
 
-Persistent lanes (``lanes`` > 0): see persistent.py.
+Persistent lanes: see persistent.py.
 """
 
 from __future__ import annotations
@@ -21,75 +21,56 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from .lane_state import (ENTRYPOINT_SENTINEL, finish_and_fetch, output_buffers, results,
-                         start_traversal)
-from .persistent import first_rays
+from .lane_state import ENTRYPOINT_SENTINEL, begin, refill, results
+from .node_bvh2 import new_stack, pop, push, start, visit_node
 from .syntax import syntax
-from .node_bvh2 import visit_node
-from .triangle import test_slot
+from .triangle import intersect_slot, record_buffer
 
 
 @syntax
-def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
-                      stack_size: int, postpone: int, triangle_test: str, stats: bool,
-                      lanes: int = 0):
+def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
     """(hitT, hitAddr, counters) per ray: the hit distance, the float4 slot of the hit
     triangle's record (-1 on a miss) and, with ``stats``, per-ray work counters (else
     None). ``rays`` = (o, d, tmin, tmax, valid), canonical (trace.canonical_rays); invalid
-    rays miss. ``lanes`` > 0: that many persistent lanes share the rays."""
-    t = backend()
-    Int32, UInt32, Float = t.Int32, t.UInt32, t.Float
-    n = dr.width(rays[3])
-    persistent = lanes > 0
-    L = lanes if persistent else n
-    counter = dr.zeros(UInt32, 1)
-    rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup = first_rays(rays, lanes,
-                                                                          triangle_test)
-    hitT = Float(tmax)
-    hitAddr = dr.full(Int32, -1, L)
-    stack = dr.alloc_local(Int32, stack_size)
-    nodeAddr, stackPtr = start_traversal(valid, stack, L)
-    leafAddr = dr.zeros(Int32, L)       # parked leaves: < 0 holds one
-    leafAddr2 = dr.zeros(Int32, L)
-    curLeaf = dr.zeros(Int32, L)
-    triAddr = dr.zeros(Int32, L)
-    nInner, nLeaves, nTris, nIter = (dr.zeros(UInt32, L) for _ in range(4))
-    outputs = output_buffers(n, persistent, stats)
-    conservative = triangle_test == "watertight"    # watertight needs a conservative box test
+    rays miss."""
+    Int32, UInt32 = backend().Int32, backend().UInt32
+    nodes, tris, verts = accel.sources(cfg)
+    buf = record_buffer(cfg, tris, verts)
+    visit = accel.node_step or visit_node
+    stack = new_stack(cfg)
+    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
+    nodeAddr, stackPtr = start(ray, stack)
+    leafAddr = dr.zeros(Int32, dr.width(alive))      # parked leaves: < 0 holds one
+    leafAddr2 = dr.zeros(Int32, dr.width(alive))
+    curLeaf = dr.zeros(Int32, dr.width(alive))
+    triAddr = dr.zeros(Int32, dr.width(alive))
 
     while alive:
-        if persistent:
+        if cfg.persistent:
             if (nodeAddr == ENTRYPOINT_SENTINEL) & (leafAddr >= 0):
-                (rayIdx, alive, o, d, tmin, tmax, valid, idir, ood, setup, hitT, hitAddr,
-                 nodeAddr, stackPtr, (nInner, nLeaves, nTris, nIter)) = finish_and_fetch(
-                    rays, counter, rayIdx, hitT, hitAddr, (nInner, nLeaves, nTris, nIter),
-                    outputs, stack, triangle_test, stats)
+                work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
+                                                                cfg, stats)
+                nodeAddr, stackPtr = start(ray, stack)
 
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
-            near, far, both, neither = visit_node(nodes, nodeAddr, idir, ood, tmin, hitT,
-                                                  int_minmax, o=o if conservative else None)
+            near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
             if neither:
-                nodeAddr = stack[stackPtr]
-                stackPtr -= 1
+                nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
                 nodeAddr = near
                 if both:
-                    stackPtr += 1
-                    stack[stackPtr] = far
-            if postpone >= 1:
+                    stackPtr = push(stack, stackPtr, far)
+            if cfg.postpone >= 1:
                 if (nodeAddr < 0) & (leafAddr >= 0):
                     leafAddr = nodeAddr
-                    nodeAddr = stack[stackPtr]
-                    stackPtr -= 1
-            if postpone >= 2:
+                    nodeAddr, stackPtr = pop(stack, stackPtr)
+            if cfg.postpone >= 2:
                 if (nodeAddr < 0) & (leafAddr2 >= 0):
                     leafAddr2 = nodeAddr
-                    nodeAddr = stack[stackPtr]
-                    stackPtr -= 1
+                    nodeAddr, stackPtr = pop(stack, stackPtr)
             if stats:
-                nInner += 1
-                nIter += 1
+                count = count.add(inner_nodes=1, iterations=1)
 
         # Leaves: the parked ones first, then the one in nodeAddr and any popped after it.
         while (curLeaf < 0) | (leafAddr < 0) | (nodeAddr < 0):
@@ -100,16 +81,13 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
                     leafAddr2 = Int32(0)
                 else:
                     curLeaf = nodeAddr
-                    nodeAddr = stack[stackPtr]
-                    stackPtr -= 1
+                    nodeAddr, stackPtr = pop(stack, stackPtr)
                 triAddr = ~curLeaf
                 if stats:
-                    nLeaves += 1
-            terminator, hit, tt = test_slot(triangle_test, tris, verts, UInt32(triAddr), o, d,
-                                            tmin, hitT, setup)
+                    count = count.add(leaves=1)
+            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT)
             if stats:
-                nTris += dr.select(terminator, 0, 1)
-                nIter += 1
+                count = count.add(triangle_tests=dr.select(terminator, 0, 1), iterations=1)
             if hit:
                 hitT = tt
                 hitAddr = triAddr
@@ -123,7 +101,7 @@ def trace_while_while(nodes, tris, verts, rays, any_hit: bool, int_minmax: bool,
             else:
                 triAddr += 3
 
-        if not persistent:
+        if not cfg.persistent:
             alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0)
 
-    return results(persistent, stats, hitT, hitAddr, (nInner, nLeaves, nTris, nIter), outputs)
+    return results(cfg, stats, work, hitT, hitAddr, count)

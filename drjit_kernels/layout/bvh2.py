@@ -46,6 +46,7 @@ class Bvh2(FetchSources):
     layout: str = "bvh2"
     index_stride: int = 1  # float4 slots per tri_index entry
     _textures: dict = None
+    node_step: object = None   # the kernels' node visit; None: the layout's own
 
     @property
     def bytes(self) -> dict:

@@ -65,6 +65,7 @@ class Cwbvh8(FetchSources):
     layout: str = "cwbvh8"
     index_stride: int = 3  # float4 slots per tri_index entry
     _textures: dict = None
+    node_step: object = None   # the kernels' node visit; None: the layout's own
 
     @property
     def bytes(self) -> dict:

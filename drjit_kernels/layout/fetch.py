@@ -10,8 +10,6 @@ leaf terminator are integer bit patterns).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import drjit as dr
 import numpy as np
 
@@ -20,13 +18,16 @@ from ..backend import backend
 TEXTURE_WIDTH = 4096
 
 
-@dataclass
 class TextureBuffer:
-    """A float4 array held in a 2D texture of TEXTURE_WIDTH x height texels."""
-    texture: object
-    width: int
-    height: int
-    n: int
+    """A float4 array held in a 2D texture of TEXTURE_WIDTH x height texels.
+
+    A plain class, not a dataclass: Dr.Jit would take a dataclass read inside a kernel's
+    loop apart into loop state; this one passes through untouched, as a Float buffer's
+    reads are captured from outside the loop."""
+    __slots__ = ("texture", "width", "height", "n")
+
+    def __init__(self, texture, width: int, height: int, n: int):
+        self.texture, self.width, self.height, self.n = texture, width, height, n
 
 
 def texture_buffer(array4: np.ndarray) -> TextureBuffer:

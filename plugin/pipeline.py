@@ -1,0 +1,119 @@
+"""The scene pipeline that bench, tune, render and the integrator share:
+
+    mi.Scene ─ scene_triangles → TriangleSoup ─ dk.build → BVH ─ dk.pack(layout) → accel
+             ─ camera rays (primary_rays) ─ hits → secondary rays (AO | diffuse)
+
+``prepared_scene`` makes the first three once per scene object and options (kept for a
+few scenes, least recently used dropped first; the BVH also sits in dk.build's disk
+cache); ``PreparedScene.accel`` packs each layout once. The two intersectors that trace
+its rays (travlab's kernels and Mitsuba's) are in intersectors.py.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from time import perf_counter
+
+import mitsuba as mi
+import numpy as np
+
+import drjit_kernels as dk
+from drjit_kernels.rays.secondary import secondary_rays
+from drjit_kernels.trace import check_accel
+
+from .scene_triangles import finite_box, scene_triangles
+
+#: scenes whose triangles and packed BVHs stay cached.
+MAX_CACHED_SCENES = 4
+
+
+@dataclass
+class PreparedScene:
+    """A scene's triangles, their geometric normals, its box, BVH and packed layouts."""
+    scene: object
+    soup: object
+    box: tuple                              # (lo, hi) float64 of the finite vertices
+    bvh: object = None
+    build_seconds: float = 0.0              # the build's own time (also for a cached tree)
+    accels: dict = field(default_factory=dict)
+    _normals: np.ndarray = None
+    _unit_normals: np.ndarray = None
+
+    @property
+    def diagonal(self) -> float:
+        return float(np.linalg.norm(self.box[1] - self.box[0]))
+
+    @property
+    def normals(self) -> np.ndarray:
+        """(M, 3) float64 geometric normals, (v1 - v0) x (v2 - v0), not normalised."""
+        if self._normals is None:
+            v = self.soup.vertices.astype(np.float64)
+            f = self.soup.faces.astype(np.int64)
+            self._normals = (np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+                             if len(f) else np.zeros((0, 3)))
+        return self._normals
+
+    @property
+    def unit_normals(self) -> np.ndarray:
+        if self._unit_normals is None:
+            n = self.normals
+            with np.errstate(invalid="ignore"):
+                self._unit_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return self._unit_normals
+
+    def accel(self, cfg):
+        """The BVH packed for ``cfg`` (its layout and stack size), packed once."""
+        key = (cfg.layout, cfg.stack_size)
+        if key not in self.accels:
+            self.accels[key] = dk.pack(self.bvh, layout=cfg.layout, stack_size=cfg.stack_size)
+        check_accel(self.accels[key], cfg)
+        return self.accels[key]
+
+    def secondary_rays(self, points, tri, view_dirs, keys, per_hit: int):
+        """(origins, directions, hit index) of ``per_hit`` AO/diffuse rays from each hit at
+        ``points`` on triangles ``tri`` seen along ``view_dirs``; ``keys`` seed each hit's
+        rotation (drjit_kernels.rays.secondary)."""
+        return secondary_rays(points, self.normals[tri], view_dirs, keys, per_hit, *self.box)
+
+
+_SCENES: OrderedDict = OrderedDict()
+
+
+def _fingerprint(scene) -> tuple:
+    """Identifies a live scene and its geometry cheaply: object id, shapes, their sizes, bounds.
+
+    mi.Scene cannot be weakly referenced; the id alone could be reused by a later scene.
+    """
+    bbox = scene.bbox()
+    return (id(scene), mi.variant(),
+            tuple(sorted((s.id(), type(s).__name__, int(s.primitive_count())) for s in scene.shapes())),
+            tuple(bbox.min), tuple(bbox.max))
+
+
+def prepared_scene(scene, *, builder: str = "sah", skip_unsupported: bool = False,
+                   drop_nonfinite: bool = False, progress=None) -> PreparedScene:
+    """The PreparedScene of ``scene`` (an mi.Scene), cached per scene object and options.
+
+    ``progress(stage, done, total)`` is told about the BVH build."""
+    key = (_fingerprint(scene), builder, skip_unsupported, drop_nonfinite)
+    if key in _SCENES:
+        _SCENES.move_to_end(key)
+        return _SCENES[key]
+    soup = scene_triangles(scene, skip_unsupported=skip_unsupported, drop_nonfinite=drop_nonfinite)
+    data = PreparedScene(scene=scene, soup=soup, box=finite_box(soup.vertices))
+    label = f"building BVH ({builder}, {soup.n_triangles:,} triangles)"
+    cb = (lambda done, total: progress(label, done, total)) if progress else None
+    t0 = perf_counter()
+    data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb,
+                        drop_nonfinite=drop_nonfinite)
+    data.build_seconds = data.bvh.build_seconds if data.bvh.cached else perf_counter() - t0
+    _SCENES[key] = data
+    while len(_SCENES) > MAX_CACHED_SCENES:
+        _SCENES.popitem(last=False)
+    return data
+
+
+def clear_cache():
+    """Forget every prepared scene (their BVHs stay in dk.build's disk cache)."""
+    _SCENES.clear()
