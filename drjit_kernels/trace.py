@@ -6,8 +6,7 @@ import drjit as dr
 
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
-from .layout.bvh2 import Bvh2
-from .layout.cwbvh8 import Cwbvh8
+from .layout import LAYOUTS
 from .memory import check_trace_memory
 from .rays.buffers import Hits, Rays
 from .kernels.cwbvh8 import trace_cwbvh8
@@ -33,7 +32,7 @@ def canonical_rays(rays: Rays):
 
 
 def check_accel(accel, cfg: TraversalConfig):
-    if not isinstance(accel, (Bvh2, Cwbvh8)):
+    if getattr(accel, "layout", None) not in LAYOUTS or not hasattr(accel, "sources"):
         raise TypeError(f"trace() needs a packed BVH from drjit_kernels.pack(), got {type(accel).__name__}")
     if accel.layout != cfg.layout:
         raise ValueError(f"the BVH is packed in layout {accel.layout!r}, but the config asks for "

@@ -13,7 +13,9 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
+import drjit_kernels as dk
 from drjit_kernels import NO_HIT
+from drjit_kernels.kernels.lane_state import COUNTERS
 from drjit_kernels.trace import finish_hits, launch, prepare_rays
 
 from .mitsuba_trace import mitsuba_any, mitsuba_closest
@@ -43,11 +45,18 @@ class TravlabIntersector(Intersector):
     def __init__(self, scene, cfg):
         self.scene, self.cfg = scene, cfg
         self.accel = scene.accel(cfg)
+        #: a scene without triangles: every ray misses, no kernel runs (and no work is counted).
+        self.empty = scene.soup.n_triangles == 0
 
     def prepare(self, rays):
         return prepare_rays(rays)
 
     def launch(self, prepared, any_hit: bool, stats: bool = False):
+        if self.empty:
+            t = dk.backend()
+            n = dr.width(prepared[3])
+            counters = {k: dr.zeros(t.UInt32, n) for k in COUNTERS} if stats else None
+            return dr.full(t.Float, dr.inf, n), dr.full(t.Int32, -1, n), counters
         return launch(self.accel, prepared, self.cfg, any_hit, stats)
 
     def hits(self, prepared, raw, any_hit: bool) -> dict:

@@ -54,3 +54,10 @@ def find_shared_scene(name: str):
 def shared_scene():
     """Callable NAME -> SceneRef for benchmark scenes (see find_shared_scene)."""
     return find_shared_scene
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that take the shared_scene fixture are marked needs_scenes."""
+    for item in items:
+        if "shared_scene" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.needs_scenes)

@@ -14,91 +14,9 @@ from drjit_kernels.build import cache as build_cache
 from drjit_kernels.build import build
 from drjit_kernels.build.binned import build_sah
 from drjit_kernels.build.bvh import BVH, sah_cost
+from checks import check_tree, random_mesh, random_soup
 
 ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")
-
-
-def random_soup(n, seed=0, size=0.05):
-    """n independent small triangles scattered in the unit cube."""
-    rng = np.random.default_rng(seed)
-    centres = rng.random((n, 1, 3))
-    v = (centres + (rng.random((n, 3, 3)) - 0.5) * size).astype(np.float32).reshape(-1, 3)
-    return v, np.arange(3 * n, dtype=np.uint32).reshape(-1, 3)
-
-
-def random_mesh(n_vertices, n_faces, seed=0, grid=None):
-    """Faces over shared vertices; with ``grid`` coordinates snap to few values (many degenerates)."""
-    rng = np.random.default_rng(seed)
-    v = rng.random((n_vertices, 3))
-    if grid:
-        v = np.round(v * grid) / grid
-    return v.astype(np.float32), rng.integers(0, n_vertices, (n_faces, 3)).astype(np.uint32)
-
-
-def node_depths(bvh):
-    depth = np.zeros(bvh.n_nodes, np.int64)
-    for i in np.flatnonzero(bvh.left >= 0):  # children always have larger ids than their parent
-        depth[bvh.left[i]] = depth[bvh.right[i]] = depth[i] + 1
-    return depth
-
-
-def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
-    """Assert every structural invariant of a built BVH over this mesh."""
-    n = bvh.n_nodes
-    assert bvh.lo.shape == bvh.hi.shape == (n, 3) and bvh.lo.dtype == bvh.hi.dtype == np.float32
-    for name in ("left", "right", "first", "count"):
-        assert getattr(bvh, name).shape == (n,) and getattr(bvh, name).dtype == np.int32
-    assert bvh.prim_index.dtype == np.uint32
-    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all()
-    assert (bvh.lo <= bvh.hi).all()
-
-    v = np.asarray(vertices, np.float32)
-    f = np.asarray(faces, np.int64)
-    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
-    assert bvh.n_triangles == len(f)
-    assert bvh.excluded == int((~finite).sum())
-    # Every kept triangle exactly once, no excluded one.
-    assert np.array_equal(np.sort(bvh.prim_index), np.flatnonzero(finite))
-
-    inner = bvh.left >= 0
-    leaves = np.flatnonzero(~inner)
-    assert (bvh.right[inner] >= 0).all() and (bvh.right[~inner] == -1).all()
-    assert (bvh.count[inner] == 0).all() and (bvh.first[inner] == 0).all()
-    assert (bvh.count[leaves] <= max_leaf_size).all()
-    if finite.any():
-        assert (bvh.count[leaves] >= 1).all()
-    # A tree rooted at 0: each other node is the child of exactly one node with a smaller id.
-    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
-    parents = np.concatenate([np.flatnonzero(inner)] * 2)
-    assert np.array_equal(np.sort(children), np.arange(1, n))
-    assert (children > parents).all()
-    # Leaf ranges tile prim_index.
-    order = np.argsort(bvh.first[leaves], kind="stable")
-    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
-    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
-    assert counts.sum() == len(bvh.prim_index)
-
-    # Boxes: inner = union of children; leaf = exact vertex bounds of its triangles.
-    l, r = bvh.left[inner], bvh.right[inner]
-    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
-    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
-    if len(bvh.prim_index):
-        corners = v[f[bvh.prim_index]]
-        owner = np.repeat(leaves[order], counts)
-        llo = np.full((n, 3), np.inf, np.float32)
-        lhi = np.full((n, 3), -np.inf, np.float32)
-        np.minimum.at(llo, owner, corners.min(axis=1))
-        np.maximum.at(lhi, owner, corners.max(axis=1))
-        assert np.array_equal(llo[leaves], bvh.lo[leaves])
-        assert np.array_equal(lhi[leaves], bvh.hi[leaves])
-    else:
-        assert n == 1 and (bvh.lo == 0).all() and (bvh.hi == 0).all()
-
-    depth = node_depths(bvh)
-    assert bvh.depth == depth.max() <= max_depth
-    assert np.isfinite(bvh.sah_cost)
-    assert bvh.sah_cost == pytest.approx(sah_cost(bvh, bvh.options.get("node_cost", 1.0),
-                                                  bvh.options.get("triangle_cost", 1.0)))
 
 
 def median_split_bvh(vertices, faces, max_leaf_size=8):
@@ -176,6 +94,7 @@ def test_one_triangle_per_leaf_when_costless_to_split():
     v, f = random_soup(200, seed=5)
     bvh = build_sah(v, f, node_cost=0.0)
     check_tree(bvh, v, f)
+    assert (bvh.count[bvh.left < 0] == 1).all()
 
 
 # --- awkward input ---------------------------------------------------------------------------

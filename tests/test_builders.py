@@ -9,66 +9,11 @@ import pytest
 import drjit_kernels as dk
 from drjit_kernels.build import cache as build_cache
 from drjit_kernels.build import BUILDERS, resolve_options
-from drjit_kernels.build.bvh import sah_cost
 from oracle import unexplained_mismatches
-from test_build import check_tree, node_depths, random_mesh, random_soup
-from test_kernel import rays, soup
+from checks import check_any, check_clipped_tree, random_mesh, random_soup, rays, soup
 
 BUILDER_NAMES = ("sah", "sweep", "sbvh")
 SAH_TOLERANCE = 1.02
-
-
-def check_sbvh_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
-    """Invariants of a tree whose leaves may hold clipped (duplicated) references.
-
-    Each finite triangle is referenced at least once, no excluded one; inner
-    boxes are the union of their children (so boxes nest); a leaf box lies
-    within the union of its triangles' boxes and meets each of them.
-    """
-    n = bvh.n_nodes
-    assert bvh.lo.dtype == bvh.hi.dtype == np.float32 and bvh.prim_index.dtype == np.uint32
-    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all() and (bvh.lo <= bvh.hi).all()
-    v = np.asarray(vertices, np.float32)
-    f = np.asarray(faces, np.int64)
-    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
-    assert bvh.n_triangles == len(f) and bvh.excluded == int((~finite).sum())
-    assert np.array_equal(np.unique(bvh.prim_index), np.flatnonzero(finite))
-
-    inner = bvh.left >= 0
-    leaves = np.flatnonzero(~inner)
-    assert (bvh.right[inner] == bvh.left[inner] + 1).all() and (bvh.count[inner] == 0).all()
-    assert (bvh.count[leaves] <= max_leaf_size).all()
-    if finite.any():
-        assert (bvh.count[leaves] >= 1).all()
-    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
-    assert np.array_equal(np.sort(children), np.arange(1, n))
-    order = np.argsort(bvh.first[leaves], kind="stable")
-    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
-    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
-    assert counts.sum() == len(bvh.prim_index)
-
-    l, r = bvh.left[inner], bvh.right[inner]
-    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
-    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
-    if len(bvh.prim_index):
-        corners = v[f[bvh.prim_index]]
-        tlo, thi = corners.min(axis=1), corners.max(axis=1)
-        owner = np.repeat(leaves[order], counts)
-        assert (tlo <= bvh.hi[owner]).all() and (thi >= bvh.lo[owner]).all(), "a leaf box misses a triangle"
-        ulo = np.full((n, 3), np.inf, np.float32)
-        uhi = np.full((n, 3), -np.inf, np.float32)
-        np.minimum.at(ulo, owner, tlo)
-        np.maximum.at(uhi, owner, thi)
-        assert (bvh.lo[leaves] >= ulo[leaves]).all() and (bvh.hi[leaves] <= uhi[leaves]).all()
-    assert bvh.depth == node_depths(bvh).max() <= max_depth
-    assert bvh.sah_cost == pytest.approx(sah_cost(bvh))
-
-
-def check_any(builder, bvh, vertices, faces, **kw):
-    if builder == "sbvh":
-        check_sbvh_tree(bvh, vertices, faces, **kw)
-    else:
-        check_tree(bvh, vertices, faces, **kw)
 
 
 def with_huge_triangles(v, f, k=4, span=3.0):
@@ -91,6 +36,7 @@ def test_random_soup_is_valid(builder, n):
     assert bvh.options == resolve_options(builder, {})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("builder", BUILDER_NAMES)
 @pytest.mark.parametrize("grid", [None, 2, 8])
 def test_shared_vertex_meshes_with_degenerates(builder, grid):
@@ -134,7 +80,7 @@ def test_depth_limit(builder, max_depth):
 def test_leaf_size_limit_sbvh(max_leaf_size):
     v, f = with_huge_triangles(*random_soup(400, seed=4, size=0.3))
     bvh = dk.build(v, f, builder="sbvh", max_leaf_size=max_leaf_size, cache=False)
-    check_sbvh_tree(bvh, v, f, max_leaf_size=max_leaf_size)
+    check_clipped_tree(bvh, v, f, max_leaf_size=max_leaf_size)
 
 
 # --- hits identical to brute force ---------------------------------------------------------------
@@ -163,7 +109,7 @@ def test_huge_triangles_are_split_and_duplicated():
     v, f = random_soup(2000, seed=9, size=0.02)
     v, f = with_huge_triangles(2 * v - 1, f, k=4, span=1.0)   # four triangles across 2000 small ones
     bvh = dk.build(v, f, builder="sbvh", cache=False)
-    check_sbvh_tree(bvh, v, f)
+    check_clipped_tree(bvh, v, f)
     big = np.arange(len(f) - 4, len(f))
     refs = np.bincount(bvh.prim_index.astype(np.int64), minlength=len(f))
     assert (refs[big] > 1).all(), refs[big]
@@ -175,6 +121,7 @@ def test_huge_triangles_are_split_and_duplicated():
 # --- SAH quality ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(3))
 def test_sah_ordering_on_random_scenes(seed):
     v, f = random_soup(4000, seed=seed, size=0.08)

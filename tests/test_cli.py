@@ -82,6 +82,7 @@ def test_scenes_lists_builtin(capsys):
     assert "hall" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
     import drjit_kernels as dk
     from drjit_kernels.config import ablation_specs
@@ -103,13 +104,14 @@ def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
 
 def test_failing_config_is_reported_and_the_rest_go_on(tmp_path, monkeypatch):
     import plugin.bench as pb
-    real = pb._time_ours
+    real = pb.time_intersector
 
-    def flaky(accel, batches, cfg, any_hit, opts):
-        if cfg.int_minmax is False and cfg.postpone == 2:
+    def flaky(inter, batches, any_hit, opts):
+        cfg = getattr(inter, "cfg", None)
+        if cfg is not None and cfg.int_minmax is False and cfg.postpone == 2:
             raise RuntimeError("simulated kernel failure")
-        return real(accel, batches, cfg, any_hit, opts)
-    monkeypatch.setattr(pb, "_time_ours", flaky)
+        return real(inter, batches, any_hit, opts)
+    monkeypatch.setattr(pb, "time_intersector", flaky)
     out = tmp_path / "r.json"
     rc = main(["bench", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
                "--rays", "primary", "--configs", "kepler:int_minmax=false,kepler", "--json", str(out)])

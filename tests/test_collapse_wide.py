@@ -14,7 +14,7 @@ import drjit_kernels as dk
 from drjit_kernels.build.bvh import BVH
 from drjit_kernels.build.sah import surface_area
 from drjit_kernels.build.collapse_wide import EMPTY, INNER, LEAF, WideBVH, collapse_to_wide
-from test_build import random_soup
+from checks import random_soup
 
 
 def check_wide(wide: WideBVH, bvh: BVH, width=8, max_leaf=3, node_cost=1.0, prim_cost=1.0):
@@ -202,6 +202,7 @@ def huge_soup(n, seed=0):
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(1, 60), seed=st.integers(0, 2 ** 16), builder=st.sampled_from(("sah", "sweep", "sbvh")),
        max_leaf_size=st.integers(1, 8), width=st.sampled_from((2, 4, 8)), huge=st.booleans())
+@pytest.mark.slow
 def test_random_meshes(n, seed, builder, max_leaf_size, width, huge):
     v, f = huge_soup(n, seed) if huge else random_soup(n, seed=seed, size=0.15)
     bvh = built(v, f, builder, max_leaf_size=max_leaf_size)
@@ -344,6 +345,7 @@ def test_duplicated_reference_is_merged():
     assert wide.n_nodes == 1 and sorted(wide.leaf_prims.tolist()) == [0, 1]
 
 
+@pytest.mark.slow
 def test_deep_chain_does_not_recurse():
     """A caterpillar tree of 3000 levels: each inner node has a leaf and the rest of the chain."""
     n = 3000
@@ -373,19 +375,23 @@ def test_deep_chain_does_not_recurse():
 
 
 @functools.lru_cache(None)
-def scene(name):
+def _scene(path):
     import plugin
     plugin.use_variant("llvm_ad_rgb")
     from plugin.scene_triangles import scene_triangles
-    from conftest import find_shared_scene
-    s = scene_triangles(str(find_shared_scene(name).xml_path))
+    s = scene_triangles(path)
     return s.vertices, s.faces
 
 
+def scene(shared_scene, name):
+    return _scene(str(shared_scene(name).xml_path))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ("sibenik", "crytek_sponza"))
 def test_benchmark_scene(shared_scene, name):
     shared_scene(name)
-    bvh = dk.build(*scene(name), builder="sah")
+    bvh = dk.build(*scene(shared_scene, name), builder="sah")
     wide = collapse_to_wide(bvh)
     check_wide(wide, bvh)
     assert wide.seconds < 30
@@ -396,7 +402,7 @@ def test_benchmark_scene(shared_scene, name):
 
 def test_sibenik_beats_naive_collapse(shared_scene):
     shared_scene("sibenik")
-    bvh = dk.build(*scene("sibenik"), builder="sah", max_leaf_size=3)
+    bvh = dk.build(*scene(shared_scene, "sibenik"), builder="sah", max_leaf_size=3)
     assert bvh.count.max() <= 3
     wide = collapse_to_wide(bvh)
     check_wide(wide, bvh)
@@ -405,10 +411,11 @@ def test_sibenik_beats_naive_collapse(shared_scene):
     assert wide.sah_cost < 0.95 * naive
 
 
+@pytest.mark.slow
 def test_sibenik_sbvh(shared_scene):
     shared_scene("sibenik")
     for max_leaf_size in (3, 8):
-        bvh = dk.build(*scene("sibenik"), builder="sbvh", max_leaf_size=max_leaf_size)
+        bvh = dk.build(*scene(shared_scene, "sibenik"), builder="sbvh", max_leaf_size=max_leaf_size)
         assert bvh.prim_index.size > bvh.n_triangles
         wide = collapse_to_wide(bvh)
         check_wide(wide, bvh)

@@ -9,7 +9,7 @@ import pytest
 import drjit_kernels as dk
 from drjit_kernels.layout.cwbvh8 import dequantise, octant_signs, pack_arrays
 
-from test_kernel import soup
+from checks import soup
 
 
 def decode(words: np.ndarray):

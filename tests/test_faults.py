@@ -74,6 +74,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_concurrent_writers_leave_a_valid_cache_entry(cache_dir, tmp_path):
     """Three processes build the same mesh at the same moment into one cache directory, then
     store and load the entry in a loop while the others do: no reader ever sees a partial or
@@ -242,6 +243,7 @@ def _peak(fn, *args):
         tracemalloc.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("builder, n", [("sah", 30000), ("sweep", 20000), ("sbvh", 8000)])
 def test_estimates_cover_the_measured_peaks(builder, n):
     """The coefficients hold on a fresh mesh (tracemalloc peaks, as they were set)."""

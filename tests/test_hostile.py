@@ -240,6 +240,7 @@ scenes = st.fixed_dictionaries({
                     builder="sweep", max_leaf_size=1))
 @example(scene=dict(kind="grid", n=30, seed=3, scale=1e-6, duplicates=4, degenerate=4, nonfinite=3,
                     builder="sbvh", max_leaf_size=2))
+@pytest.mark.slow
 def test_hostile_scenes_and_rays_agree_with_float64(scene):
     v, f = make_scene(scene["kind"], scene["n"], scene["seed"], scene["scale"], scene["duplicates"],
                       scene["degenerate"], scene["nonfinite"], scene.get("offset", 0.0))
@@ -337,6 +338,7 @@ def check_no_leaks(v, f, o, d, adjacent, accel, where):
 @given(kind=st.sampled_from(["tetra", "cube", "sphere"]), seed=st.integers(0, 2 ** 31),
        scale=st.sampled_from([1e-6, 1.0, 1e6]), offset=st.sampled_from([0.0, 3.0]),
        rotate=st.booleans(), max_leaf_size=st.sampled_from([1, 8]))
+@pytest.mark.slow
 def test_watertight_closed_meshes_do_not_leak_through_edges_or_vertices(kind, seed, scale, offset, rotate,
                                                                          max_leaf_size):
     rng = np.random.default_rng(seed)
@@ -350,6 +352,7 @@ def test_watertight_closed_meshes_do_not_leak_through_edges_or_vertices(kind, se
         check_no_leaks(v, f, o, d, adjacent, accel, f"{kind} scale {scale:g} offset {offset} {accel.layout}")
 
 
+@pytest.mark.slow
 def test_watertight_axis_parallel_rays_through_cube_edges_and_diagonals():
     """Exact rays with +-0.0 components, from inside a cube: along an axis through a diagonal
     of the face they leave by (the edge its two triangles share, or across both), along a face
@@ -403,6 +406,7 @@ def plane_grid(n=4):
     return v, f, inner, [e for e, c in count.items() if c == 2]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1e-6, 1.0, 1e6])
 def test_watertight_plane_grid_from_above(scale):
     """Rays from above onto interior vertices and shared edges of a planar grid, oblique and
@@ -456,6 +460,7 @@ def check_large_mesh(v, f, o, d, accel, configs, chunk=65536):
     return bound
 
 
+@pytest.mark.slow
 def test_a_million_triangles_with_one_centroid():
     """2^20 triangles whose boxes all have centroid 0: the builder cannot split by position; it
     must still terminate with bounded leaves and depth, and the kernels find the closest hit."""
@@ -472,6 +477,7 @@ def test_a_million_triangles_with_one_centroid():
     assert np.isfinite(bound).sum() >= 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("builder", ["sweep", "sbvh"])
 def test_equal_centroids_with_every_builder(builder):
     n = 20000
@@ -495,6 +501,7 @@ def geometric_scene(m=150):
     return v, np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("builder", ["sah", "sweep", "sbvh"])
 def test_default_trees_fit_the_default_stack_and_deeper_ones_fail_at_pack(builder):
     """Every tree the builders make with default options packs with the default 64-entry stack;

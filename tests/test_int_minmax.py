@@ -4,6 +4,7 @@ no -0.0 in origins or stored bounds, tmin >= +0; boxes within +-1e6; any directi
 including zero and -0.0 components and axis-parallel rays; hitT up to +inf)."""
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -42,6 +43,7 @@ def decisions(cases, int_minmax):
     return np.array(hit0), np.array(hit1)
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.large_base_example, HealthCheck.too_slow])
 @given(st.lists(case, min_size=1, max_size=128))
 def test_int_minmax_decides_as_float(cases):

@@ -238,6 +238,7 @@ def test_unsupported_shapes_need_skip_unsupported():
     assert np.allclose(ours[..., 3], ref[..., 3], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_ao_agrees_with_mitsuba_on_sibenik(shared_scene):
     ref = shared_scene("sibenik")
     scene = mi.load_file(str(ref.xml_path), resx=64, resy=48)

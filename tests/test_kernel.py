@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 import drjit_kernels as dk
+from checks import rays, soup
 from oracle import EDGE, brute_force, unexplained_mismatches
+
 
 def _configs():
     """Every implemented value of every flag, in a broad sample of combinations."""
@@ -40,34 +42,10 @@ CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
            dk.TraversalConfig(layout="cwbvh8", int_minmax=True),
            dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight", persistent=True)]
 LAYOUTS = ("bvh2", "cwbvh8")
-
-
-def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(-1, 1, (m, 1, 3))
-    tri = c + rng.normal(0, spread, (m, 3, 3))
-    if degenerate:   # zero-area: repeated vertex, collinear, a point
-        tri[:degenerate, 1] = tri[:degenerate, 0]
-        tri[degenerate:2 * degenerate, 2] = 0.5 * (tri[degenerate:2 * degenerate, 0] + tri[degenerate:2 * degenerate, 1])
-    if coplanar:     # exact duplicates and triangles sharing a plane
-        tri[-coplanar:] = tri[:coplanar]
-    v = tri.reshape(-1, 3).astype(np.float32)
-    return v, np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
-
-
-def rays(seed, n, v):
-    rng = np.random.default_rng(seed + 1000)
-    o = rng.uniform(-1.6, 1.6, (n, 3)).astype(np.float32)
-    # a quarter of the origins inside the geometry's boxes: on or near triangles
-    k = n // 4
-    o[:k] = v[rng.integers(0, len(v), k)] + rng.normal(0, 0.01, (k, 3))
-    d = rng.normal(size=(n, 3)).astype(np.float32)
-    # axis-parallel rays, with -0.0 components
-    a = n // 8
-    d[k:k + a] = 0.0
-    d[k:k + a, rng.integers(0, 3, a)] = rng.choice([-1.0, 1.0], a)
-    d[k:k + a] *= np.where(rng.random((a, 3)) < 0.5, -1.0, 1.0).astype(np.float32)   # -0.0
-    return o, d
+#: CONFIGS as parameters: the first and the first cwbvh8 one in the quick loop, the rest slow.
+QUICK = (0, 5)
+CONFIG_PARAMS = [pytest.param(c, marks=() if i in QUICK else pytest.mark.slow, id=f"cfg{i}")
+                 for i, c in enumerate(CONFIGS)]
 
 
 def check(v, f, o, d, tmin, tmax, cfg):
@@ -87,13 +65,16 @@ def check(v, f, o, d, tmin, tmax, cfg):
 
 @pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.layout}-{c.loop}-p{c.postpone}-{c.triangle_test}"
                          f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}")
+@pytest.mark.slow
 def test_every_flag_combination(cfg):
     v, f = soup(5)
     o, d = rays(5, 2000, v)
     check(v, f, o, d, 0.0, np.inf, cfg)
 
 
-@pytest.mark.parametrize("seed,cfg", list(itertools.product(range(3), CONFIGS)))
+@pytest.mark.parametrize("seed,cfg", [pytest.param(seed, p.values[0], marks=p.marks if seed == 0 else
+                                                   pytest.mark.slow, id=f"{seed}-{p.id}")
+                                      for seed in range(3) for p in CONFIG_PARAMS])
 def test_random_scene_closest_and_any(seed, cfg):
     v, f = soup(seed)
     o, d = rays(seed, 3000, v)
@@ -101,7 +82,7 @@ def test_random_scene_closest_and_any(seed, cfg):
     assert (bi >= 0).sum() > 300   # the test exercises hits, not just misses
 
 
-@pytest.mark.parametrize("cfg", CONFIGS)
+@pytest.mark.parametrize("cfg", CONFIG_PARAMS)
 def test_tmin_tmax_limits(cfg):
     v, f = soup(7)
     o, d = rays(7, 3000, v)
@@ -111,7 +92,7 @@ def test_tmin_tmax_limits(cfg):
     check(v, f, o, d, tmin, tmax, cfg)
 
 
-@pytest.mark.parametrize("cfg", CONFIGS)
+@pytest.mark.parametrize("cfg", CONFIG_PARAMS)
 def test_degenerate_and_coplanar_triangles(cfg):
     v, f = soup(11, m=500, degenerate=40, coplanar=60)
     o, d = rays(11, 3000, v)

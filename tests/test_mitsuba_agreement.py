@@ -24,6 +24,7 @@ def rows_of(name, shared_scene):
     return _rows[name]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", SCENES)
 @pytest.mark.parametrize("ray_type", ("primary", "ao", "diffuse"))
 def test_agreement_with_mitsuba(scene, ray_type, shared_scene):
@@ -36,6 +37,7 @@ def test_agreement_with_mitsuba(scene, ray_type, shared_scene):
         assert row["mrays_per_s"] > 0 and row["mitsuba_mrays_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_schema_fields(shared_scene):
     required = {"scene", "triangles", "ray_type", "config", "flags", "rays", "mrays_per_s",
                 "mitsuba_mrays_per_s", "hit_agreement", "triangle_agreement", "max_rel_t_error",
@@ -45,6 +47,7 @@ def test_schema_fields(shared_scene):
         assert row["triangles"] == 76529
 
 
+@pytest.mark.slow
 def test_every_flag_value_agrees_with_mitsuba_and_baseline(shared_scene):
     """Each single-flag change of the baseline and of kepler, plus persistent/texture
     combinations: the same hits as Mitsuba and as the baseline, on sibenik."""

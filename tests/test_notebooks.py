@@ -57,6 +57,7 @@ def test_committed_without_outputs(path):
     assert not dirty, f"{path.name}: cells {dirty} carry outputs; strip them before committing"
 
 
+@pytest.mark.slow
 def test_kernel_is_this_interpreter(notebook_env):
     """kernel_name='python3' must start this environment's Python (the venv's), not another one."""
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
@@ -67,6 +68,7 @@ def test_kernel_is_this_interpreter(notebook_env):
     assert Path(executable).resolve() == Path(sys.executable).resolve(), (executable, sys.executable)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, notebook_env):
     nb = nbformat.read(path, as_version=4)

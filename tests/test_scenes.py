@@ -204,6 +204,7 @@ def _read_ply(path):
     return header, V, rec
 
 
+@pytest.mark.slow
 def test_generation_is_deterministic(tmp_path):
     first = procedural.generate("hall", cache_dir=tmp_path / "one")
     second = procedural.generate("hall", cache_dir=tmp_path / "two")
@@ -218,6 +219,7 @@ def test_default_hall_size(hall):
     assert hall.xml_path.parent.name == f"hall-{info.default_triangles}-v{procedural.GENERATOR_VERSION}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", [30_000, 80_000, 400_000])
 def test_size_parameter_scales_the_mesh(target):
     mesh = procedural.build_hall(target)

@@ -42,9 +42,13 @@ class Rays:
                    upload(tmin, t.Float), upload(tmax, t.Float))
 
     def to_numpy(self):
-        return (np.array(self.o).T.reshape(-1, 3) if dr.width(self.o) else np.zeros((0, 3), np.float32),
-                np.array(self.d).T.reshape(-1, 3) if dr.width(self.d) else np.zeros((0, 3), np.float32),
-                np.array(self.tmin), np.array(self.tmax))
+        """(o, d, tmin, tmax) as numpy, (N, 3) and (N,); width-1 values (a pinhole camera's
+        shared origin) are broadcast to the N rays."""
+        n = len(self)
+        vec = lambda x: np.broadcast_to(np.array(x, np.float32).T.reshape(-1, 3), (n, 3)).copy() \
+            if dr.width(x) else np.zeros((0, 3), np.float32)
+        scalar = lambda x: np.broadcast_to(np.array(x, np.float32), (n,)).copy()
+        return vec(self.o), vec(self.d), scalar(self.tmin), scalar(self.tmax)
 
     def take(self, index) -> "Rays":
         """The rays at ``index`` (a UInt32 array), as a new evaluated buffer."""

@@ -1,0 +1,175 @@
+"""What several test modules share: the random meshes and rays they test on, and the
+checks of a built tree's invariants (exact for object-split builders; for SBVH, whose
+leaves hold clipped and duplicated references, the invariants that still hold)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drjit_kernels.build.bvh import sah_cost
+
+
+def random_soup(n, seed=0, size=0.05):
+    """n independent small triangles scattered in the unit cube."""
+    rng = np.random.default_rng(seed)
+    centres = rng.random((n, 1, 3))
+    v = (centres + (rng.random((n, 3, 3)) - 0.5) * size).astype(np.float32).reshape(-1, 3)
+    return v, np.arange(3 * n, dtype=np.uint32).reshape(-1, 3)
+
+
+def random_mesh(n_vertices, n_faces, seed=0, grid=None):
+    """Faces over shared vertices; with ``grid`` coordinates snap to few values (many degenerates)."""
+    rng = np.random.default_rng(seed)
+    v = rng.random((n_vertices, 3))
+    if grid:
+        v = np.round(v * grid) / grid
+    return v.astype(np.float32), rng.integers(0, n_vertices, (n_faces, 3)).astype(np.uint32)
+
+
+def soup(seed, m=400, spread=0.2, degenerate=0, coplanar=0):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-1, 1, (m, 1, 3))
+    tri = c + rng.normal(0, spread, (m, 3, 3))
+    if degenerate:   # zero-area: repeated vertex, collinear, a point
+        tri[:degenerate, 1] = tri[:degenerate, 0]
+        tri[degenerate:2 * degenerate, 2] = 0.5 * (tri[degenerate:2 * degenerate, 0] + tri[degenerate:2 * degenerate, 1])
+    if coplanar:     # exact duplicates and triangles sharing a plane
+        tri[-coplanar:] = tri[:coplanar]
+    v = tri.reshape(-1, 3).astype(np.float32)
+    return v, np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+
+
+def rays(seed, n, v):
+    rng = np.random.default_rng(seed + 1000)
+    o = rng.uniform(-1.6, 1.6, (n, 3)).astype(np.float32)
+    # a quarter of the origins inside the geometry's boxes: on or near triangles
+    k = n // 4
+    o[:k] = v[rng.integers(0, len(v), k)] + rng.normal(0, 0.01, (k, 3))
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    # axis-parallel rays, with -0.0 components
+    a = n // 8
+    d[k:k + a] = 0.0
+    d[k:k + a, rng.integers(0, 3, a)] = rng.choice([-1.0, 1.0], a)
+    d[k:k + a] *= np.where(rng.random((a, 3)) < 0.5, -1.0, 1.0).astype(np.float32)   # -0.0
+    return o, d
+
+
+def node_depths(bvh):
+    depth = np.zeros(bvh.n_nodes, np.int64)
+    for i in np.flatnonzero(bvh.left >= 0):  # children always have larger ids than their parent
+        depth[bvh.left[i]] = depth[bvh.right[i]] = depth[i] + 1
+    return depth
+
+
+def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
+    """Assert every structural invariant of a built BVH over this mesh."""
+    n = bvh.n_nodes
+    assert bvh.lo.shape == bvh.hi.shape == (n, 3) and bvh.lo.dtype == bvh.hi.dtype == np.float32
+    for name in ("left", "right", "first", "count"):
+        assert getattr(bvh, name).shape == (n,) and getattr(bvh, name).dtype == np.int32
+    assert bvh.prim_index.dtype == np.uint32
+    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all()
+    assert (bvh.lo <= bvh.hi).all()
+
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces, np.int64)
+    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    assert bvh.n_triangles == len(f)
+    assert bvh.excluded == int((~finite).sum())
+    # Every kept triangle exactly once, no excluded one.
+    assert np.array_equal(np.sort(bvh.prim_index), np.flatnonzero(finite))
+
+    inner = bvh.left >= 0
+    leaves = np.flatnonzero(~inner)
+    assert (bvh.right[inner] >= 0).all() and (bvh.right[~inner] == -1).all()
+    assert (bvh.count[inner] == 0).all() and (bvh.first[inner] == 0).all()
+    assert (bvh.count[leaves] <= max_leaf_size).all()
+    if finite.any():
+        assert (bvh.count[leaves] >= 1).all()
+    # A tree rooted at 0: each other node is the child of exactly one node with a smaller id.
+    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
+    parents = np.concatenate([np.flatnonzero(inner)] * 2)
+    assert np.array_equal(np.sort(children), np.arange(1, n))
+    assert (children > parents).all()
+    # Leaf ranges tile prim_index.
+    order = np.argsort(bvh.first[leaves], kind="stable")
+    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
+    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
+    assert counts.sum() == len(bvh.prim_index)
+
+    # Boxes: inner = union of children; leaf = exact vertex bounds of its triangles.
+    l, r = bvh.left[inner], bvh.right[inner]
+    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
+    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    if len(bvh.prim_index):
+        corners = v[f[bvh.prim_index]]
+        owner = np.repeat(leaves[order], counts)
+        llo = np.full((n, 3), np.inf, np.float32)
+        lhi = np.full((n, 3), -np.inf, np.float32)
+        np.minimum.at(llo, owner, corners.min(axis=1))
+        np.maximum.at(lhi, owner, corners.max(axis=1))
+        assert np.array_equal(llo[leaves], bvh.lo[leaves])
+        assert np.array_equal(lhi[leaves], bvh.hi[leaves])
+    else:
+        assert n == 1 and (bvh.lo == 0).all() and (bvh.hi == 0).all()
+
+    depth = node_depths(bvh)
+    assert bvh.depth == depth.max() <= max_depth
+    assert np.isfinite(bvh.sah_cost)
+    assert bvh.sah_cost == pytest.approx(sah_cost(bvh, bvh.options.get("node_cost", 1.0),
+                                                  bvh.options.get("triangle_cost", 1.0)))
+
+
+def check_clipped_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
+    """Invariants of a tree whose leaves may hold clipped (duplicated) references.
+
+    Each finite triangle is referenced at least once, no excluded one; inner
+    boxes are the union of their children (so boxes nest); a leaf box lies
+    within the union of its triangles' boxes and meets each of them.
+    """
+    n = bvh.n_nodes
+    assert bvh.lo.dtype == bvh.hi.dtype == np.float32 and bvh.prim_index.dtype == np.uint32
+    assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all() and (bvh.lo <= bvh.hi).all()
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces, np.int64)
+    finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    assert bvh.n_triangles == len(f) and bvh.excluded == int((~finite).sum())
+    assert np.array_equal(np.unique(bvh.prim_index), np.flatnonzero(finite))
+
+    inner = bvh.left >= 0
+    leaves = np.flatnonzero(~inner)
+    assert (bvh.right[inner] == bvh.left[inner] + 1).all() and (bvh.count[inner] == 0).all()
+    assert (bvh.count[leaves] <= max_leaf_size).all()
+    if finite.any():
+        assert (bvh.count[leaves] >= 1).all()
+    children = np.concatenate([bvh.left[inner], bvh.right[inner]])
+    assert np.array_equal(np.sort(children), np.arange(1, n))
+    order = np.argsort(bvh.first[leaves], kind="stable")
+    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
+    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
+    assert counts.sum() == len(bvh.prim_index)
+
+    l, r = bvh.left[inner], bvh.right[inner]
+    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
+    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    if len(bvh.prim_index):
+        corners = v[f[bvh.prim_index]]
+        tlo, thi = corners.min(axis=1), corners.max(axis=1)
+        owner = np.repeat(leaves[order], counts)
+        assert (tlo <= bvh.hi[owner]).all() and (thi >= bvh.lo[owner]).all(), "a leaf box misses a triangle"
+        ulo = np.full((n, 3), np.inf, np.float32)
+        uhi = np.full((n, 3), -np.inf, np.float32)
+        np.minimum.at(ulo, owner, tlo)
+        np.maximum.at(uhi, owner, thi)
+        assert (bvh.lo[leaves] >= ulo[leaves]).all() and (bvh.hi[leaves] <= uhi[leaves]).all()
+    assert bvh.depth == node_depths(bvh).max() <= max_depth
+    assert bvh.sah_cost == pytest.approx(sah_cost(bvh))
+
+
+def check_any(builder, bvh, vertices, faces, **kw):
+    """check_tree, or check_clipped_tree for the SBVH builder."""
+    if builder == "sbvh":
+        check_clipped_tree(bvh, vertices, faces, **kw)
+    else:
+        check_tree(bvh, vertices, faces, **kw)

@@ -1,0 +1,89 @@
+"""Same-run benchmark of two source trees (an old and a new commit): ``travlab bench`` from
+each, alternating A B A B so that drift on a shared machine hits both alike, and one result
+file with every run's MRays/s, Mitsuba's from the same run, and the new/old ratio per row.
+
+    git archive OLD drjit_kernels plugin scenes | tar -x -C /tmp/old
+    python tools/ab_bench.py --trees /tmp/old . --labels old,new --rounds 2 \\
+        --out results/llvm/ab.json -- sibenik crytek_sponza --res 512x384 --spp2 8 --configs baseline,auto
+
+Everything after ``--`` goes to ``travlab bench`` of both trees (each imports its own
+drjit_kernels, plugin and scenes through PYTHONPATH); both share one TRAVLAB_CACHE, so
+their BVHs are built once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.json"
+        env = {**os.environ, "PYTHONPATH": str(tree.resolve()), "TRAVLAB_CACHE": str(cache)}
+        cmd = [sys.executable, "-c", "import sys; from plugin.cli import main; sys.exit(main())",
+               "bench", *bench_args, "--json", str(out)]
+        subprocess.run(cmd, env=env, check=True, cwd=tmp)
+        return json.loads(out.read_text())
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    split = argv.index("--") if "--" in argv else len(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--trees", nargs=2, required=True, metavar=("OLD", "NEW"))
+    p.add_argument("--labels", default="old,new")
+    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv[:split])
+    bench_args = argv[split + 1:]
+    labels = args.labels.split(",")
+    trees = [Path(t) for t in args.trees]
+    cache = Path(tempfile.mkdtemp(prefix="travlab-ab-"))
+    docs = {label: [] for label in labels}
+    for r in range(args.rounds):
+        for label, tree in zip(labels, trees):
+            print(f"round {r + 1}/{args.rounds}: {label} ({tree})", flush=True)
+            docs[label].append(run_bench(tree, bench_args, cache))
+
+    rows = {}
+    for label in labels:
+        for rnd, doc in enumerate(docs[label]):
+            for run in doc["runs"]:
+                key = (run["scene"], run["ray_type"], run["config"])
+                row = rows.setdefault(key, {"scene": key[0], "ray_type": key[1], "config": key[2],
+                                            "flags": run["flags"], "rays": run["rays"]})
+                row.setdefault(f"{label}_mrays_per_s", []).append(run["mrays_per_s"])
+                row.setdefault(f"{label}_mitsuba_mrays_per_s", []).append(run["mitsuba_mrays_per_s"])
+                row.setdefault(f"{label}_hit_agreement", []).append(run["hit_agreement"])
+                row.setdefault(f"{label}_hits", []).append(run.get("hits"))
+    a, b = labels
+    for row in rows.values():
+        ma = statistics.median(x for x in row[f"{a}_mrays_per_s"] if x)
+        mb = statistics.median(x for x in row[f"{b}_mrays_per_s"] if x)
+        row[f"{b}_over_{a}"] = mb / ma
+        row["same_hits"] = len(set(row[f"{a}_hits"] + row[f"{b}_hits"])) == 1
+    first = docs[a][0]
+    doc = {"what": f"same-run benchmark of two source trees, alternating {args.rounds} rounds",
+           "labels": labels, "trees": [str(t) for t in trees], "bench_args": bench_args,
+           "device": first["device"], "variant": first["variant"],
+           "travlab_version": first["travlab_version"], "rounds": docs, "rows": list(rows.values())}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(doc, indent=1))
+    print(f"{'scene':16s} {'rays':8s} {'config':40s} {a:>9s} {b:>9s} {b}/{a}  same hits")
+    for row in rows.values():
+        print(f"{row['scene']:16s} {row['ray_type']:8s} {row['config']:40s} "
+              f"{statistics.median(row[f'{a}_mrays_per_s']):9.1f} {statistics.median(row[f'{b}_mrays_per_s']):9.1f} "
+              f"{row[f'{b}_over_{a}']:.3f}  {row['same_hits']}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
