@@ -15,23 +15,28 @@ def parser() -> argparse.ArgumentParser:
                                 "in Dr.Jit, measured against Mitsuba 3's own intersector.")
     sub = p.add_subparsers(dest="command", required=True)
 
+    from .report import COLUMNS
     b = sub.add_parser("bench", help="trace primary/AO/diffuse rays with travlab and Mitsuba; "
-                       "compare hits and MRays/s")
+                       "compare hits and MRays/s", epilog="The table's columns:\n" + COLUMNS,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("scenes", nargs="*", metavar="SCENE",
                    help="scene XML, folder or known name (default: the built-in scene)")
-    b.add_argument("--rays", type=ray_types, default=RAY_TYPES, help="primary,ao,diffuse")
+    b.add_argument("--rays", type=ray_types, default=RAY_TYPES,
+                   help="comma-separated ray types (default: primary,ao,diffuse)")
     b.add_argument("--configs", default="baseline,auto",
                    help="comma-separated configs: PRESET[:flag=value...], presets baseline, tesla, "
                         "fermi, kepler and auto (the tuned or default best of this backend); "
                         "e.g. kepler,kepler:int_minmax=false (default: baseline,auto)")
     b.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb | cuda_ad_rgb")
     b.add_argument("--res", type=resolution, default=None, help="WIDTHxHEIGHT (default: the film's)")
-    b.add_argument("--spp2", type=positive_int, default=32, help="secondary rays per primary hit")
+    b.add_argument("--spp2", type=positive_int, default=32,
+                   help="AO and diffuse rays per primary hit (default: 32, the paper's)")
     b.add_argument("--repeats", type=positive_int, default=None,
                    help="timed runs per measurement (default 3 on llvm, 10 on cuda)")
     b.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 / 2)")
     b.add_argument("--no-sort", action="store_true", help="do not sort secondary rays")
-    b.add_argument("--batch", type=positive_int, default=1 << 20, help="secondary rays per batch")
+    b.add_argument("--batch", type=positive_int, default=1 << 20,
+                   help="secondary rays per sorted batch (default: 1048576 = 2^20, the paper's)")
     b.add_argument("--builder", default="sah",
                    help="BVH builder(s), comma-separated: sah, sweep, sbvh (each scene is run once per builder)")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
@@ -127,7 +132,8 @@ def cmd_bench(args, console):
         doc["interrupted"] = True
     if args.ablate:
         doc["ablation_base"] = args.ablate
-    print_table(console, doc)
+    if rows or not failed:        # a run where every scene failed shows its errors alone
+        print_table(console, doc)
     if args.ablate:
         print_ablation(console, doc, args.ablate)
     if args.json:

@@ -104,8 +104,31 @@ def write_heatmap(path, values: np.ndarray, label: str, title: str | None = None
     the rest; pixels beyond saturate, as the bar's arrows show. Pixels where ``marks`` is
     True get a ring, so that single pixels stay visible. One image pixel is one PNG pixel.
     """
-    import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig, colours, vmin, vmax = heatmap_figure(values, label, title, cmap, vmin, vmax, percentile, marks)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
+    with atomic_path(path) as tmp:
+        _palette_png(rgb, colours, tmp)
+    return vmin, vmax
+
+
+def _text_px(text: str, size: float, dpi: int) -> float:
+    """Width in pixels of ``text`` at font ``size`` (points)."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import TextToPath
+    width, _, _ = TextToPath().get_text_width_height_descent(text, FontProperties(size=size), ismath=False)
+    return width * dpi / 72.0
+
+
+def heatmap_figure(values, label, title=None, cmap="inferno", vmin=None, vmax=None, percentile=99.5,
+                   marks=None):
+    """(figure, colour map, vmin, vmax) of write_heatmap. The title and the colour bar's label
+    are lines of text above the image, and the figure is at least as wide as they are, so
+    they fit at any image size (a label along a short bar would be cut)."""
+    import matplotlib
     from matplotlib.figure import Figure
 
     v = np.asarray(values, np.float64)
@@ -120,9 +143,12 @@ def write_heatmap(path, values: np.ndarray, label: str, title: str | None = None
     vmax = vmax if vmax > vmin else vmin + 1.0
     below = bool(finite.size and finite.min() < vmin)
     above = bool(finite.size and finite.max() > vmax)
-    dpi = 100
-    bar_px, pad_px, top_px = 110, 8, 28 if title else 8
-    W, H = (w + bar_px + 2 * pad_px), (h + top_px + pad_px)
+    dpi, pad_px, line_px, bar_px = 100, 8, 16, 60
+    lines = [(t, size) for t, size in ((title, 9), (label, 8)) if t]
+    top_px = pad_px + line_px * len(lines)
+    text_px = max((_text_px(t, size, dpi) for t, size in lines), default=0.0)
+    W = int(max(w + bar_px + 2 * pad_px, np.ceil(text_px) + 2 * pad_px))
+    H = h + top_px + pad_px
     fig = Figure(figsize=(W / dpi, H / dpi), dpi=dpi)
     ax = fig.add_axes((pad_px / W, pad_px / H, w / W, h / H))
     colours = matplotlib.colormaps[cmap].resampled(COLOURMAP_ENTRIES)
@@ -136,16 +162,10 @@ def write_heatmap(path, values: np.ndarray, label: str, title: str | None = None
     cax = fig.add_axes(((w + 2 * pad_px) / W, pad_px / H + 0.05 * h / H, 14 / W, 0.9 * h / H))
     extend = {(False, False): "neither", (True, False): "min", (False, True): "max"}.get((below, above), "both")
     bar = fig.colorbar(im, cax=cax, extend=extend)
-    bar.set_label(label, fontsize=8)
     bar.ax.tick_params(labelsize=7)
-    if title:
-        fig.text(pad_px / W, 1 - 6 / H, title, fontsize=9, va="top")
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
-    with atomic_path(path) as tmp:
-        _palette_png(rgb, colours, tmp)
-    return vmin, vmax
+    for k, (text, size) in enumerate(lines):
+        fig.text(pad_px / W, 1 - (pad_px / 2 + k * line_px) / H, text, fontsize=size, va="top")
+    return fig, colours, vmin, vmax
 
 
 def _palette_png(rgb: np.ndarray, colours, path) -> None:

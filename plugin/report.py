@@ -37,13 +37,22 @@ def _pct(x):
     return "-" if x is None else f"{100 * x:.3f}%"
 
 
+#: what each column of the benchmark table measures (the table's caption, the README, --help).
+COLUMNS = """\
+travlab, Mitsuba: MRays/s of the trace kernels alone, on the same rays; ratio = travlab / Mitsuba.
+hit agree: share of rays on which both hit something or both miss.
+tri agree: of the rays both hit, the share on the same triangle or at the same distance (a tie).
+max rel t err: the largest |t - t_Mitsuba| / t_Mitsuba over the rays both hit on the same
+triangle: the single worst ray (grazing rays have an ill-conditioned t), not a typical error."""
+
+
 def print_table(console, doc):
     from rich.table import Table
     table = Table(title=f"travlab {doc['travlab_version']} on {doc['device']} ({doc['variant']})")
-    table.caption = "MRays/s: trace kernels only; agreement with Mitsuba on the same rays"
+    table.caption = COLUMNS
     for col, just in (("scene", "left"), ("rays", "left"), ("config", "left"), ("count", "right"),
-                      ("ours", "right"), ("Mitsuba", "right"), ("ratio", "right"),
-                      ("hit", "right"), ("tri", "right"), ("t err", "right")):
+                      ("travlab", "right"), ("Mitsuba", "right"), ("ratio", "right"),
+                      ("hit agree", "right"), ("tri agree", "right"), ("max rel t err", "right")):
         table.add_column(col, justify=just, overflow="fold")
     several = len({r.get("builder") for r in doc["runs"]}) > 1
     for r in doc["runs"]:

@@ -44,7 +44,8 @@ def find_shared_scene(name: str):
     if ref is not None:
         return ref
     dirs = ", ".join(str(d) for d in scene_dirs()) or "none ($TRAVLAB_SCENES is empty)"
-    msg = f"benchmark scene {name!r} not found as {name}/scene.xml in the scene directories: {dirs}"
+    msg = (f"needs benchmark scene {name!r}: no {name}/scene.xml in the scene directories ({dirs}); "
+           f"to run it, set TRAVLAB_SCENES to a folder that holds {name}/scene.xml")
     if require_scenes():
         pytest.fail(f"{msg} (TRAVLAB_REQUIRE_SCENES=1)", pytrace=False)
     pytest.skip(msg)

@@ -332,3 +332,19 @@ def test_layout_property_renders_cwbvh8_like_bvh2():
         assert np.array_equal(wide, narrow), rays
     with pytest.raises(Exception, match="postpone"):
         load_integrator(layout="cwbvh8", config="kepler")
+
+
+@pytest.mark.parametrize("size", [(16, 12), (160, 120), (640, 480)])
+def test_heatmap_labels_fit_at_any_size(size):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from plugin.image_io import heatmap_figure
+    from plugin.render_cli import HEATMAP_LABEL
+    w, h = size
+    fig, *_ = heatmap_figure(np.random.default_rng(0).random((h, w)) * 50, HEATMAP_LABEL, "sibenik ao")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig.bbox
+    for text in fig.texts + fig.axes[1].get_yticklabels():
+        e = text.get_window_extent(canvas.get_renderer())
+        assert e.x0 >= box.x0 and e.x1 <= box.x1 and e.y0 >= box.y0 and e.y1 <= box.y1, (text.get_text(), e, box)
