@@ -55,6 +55,19 @@ class _NullProgress:
     def build(self, done, total): pass
 
 
+def work_units(opts: BenchOptions, scenes: int) -> float:
+    """The benchmark's work, for a progress display's time estimate: per scene its set-up
+    and, per ray type, each intersector's measurement, weighted by its rays (a secondary
+    ray type has about ``spp2`` rays per primary ray)."""
+    per_type = {"primary": 1.0, "ao": float(opts.spp2), "diffuse": float(opts.spp2)}
+    measured = len(opts.configs) + (1 if opts.mitsuba else 0)
+    return scenes * (SETUP_UNITS * opts.spp2 + measured * sum(per_type[r] for r in opts.ray_types))
+
+
+#: a scene's set-up (load, build, rays) in work units of one primary-ray measurement per spp2.
+SETUP_UNITS = 2.0
+
+
 def _secondary_sets(data, prim_rays, pixels, hits, opts, ao_radius):
     """The AO and diffuse ray batches (Rays) from the primary hits."""
     hit = hits["hit"]
@@ -160,6 +173,7 @@ def prepare_scene(ref, opts: BenchOptions, progress) -> SceneSetup:
                            extra_bytes=32 * n_secondary * n_types)
         setup.sets.update(_secondary_sets(data, prim, pixels, prim_hits, opts, ao_radius))
     _setups[key] = setup
+    progress.advance(SETUP_UNITS * opts.spp2)
     return setup
 
 
@@ -181,11 +195,13 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
         batches = sets[ray_type]
         n_rays = sum(len(b) for b in batches)
         any_hit = ray_type == "ao"
+        units = 1.0 if ray_type == "primary" else float(opts.spp2)
         mi_ms, mi_hits = 0.0, []
         if opts.mitsuba:
             progress.stage(f"{ref.name} {ray_type}: Mitsuba ({n_rays:,} rays)")
             mi_ms, mi_hits = time_intersector(MitsubaIntersector(data, coherent=ray_type == "primary"),
                                               batches, any_hit, opts)
+            progress.advance(units)
         for name, cfg in configs:
             progress.stage(f"{ref.name} {ray_type}: travlab {name} ({n_rays:,} rays)")
             try:
@@ -193,6 +209,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                 ms, hits = time_intersector(ours, batches, any_hit, opts)
                 counters = work_counters(ours, batches, any_hit) if opts.stats else None
             except Exception as e:        # a failing config is reported; the others go on
+                progress.advance(units)
                 progress.stage(f"{ref.name} {ray_type}: travlab {name} FAILED: {e}")
                 rows.append({**common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
                              "rays": n_rays, "error": f"{type(e).__name__}: {e}",
@@ -201,6 +218,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                              "hit_agreement": None, "triangle_agreement": None,
                              "max_rel_t_error": None})
                 continue
+            progress.advance(units)
             agree = Agreement()
             for h, m in zip(hits, mi_hits):
                 if any_hit:

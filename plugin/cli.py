@@ -111,7 +111,9 @@ def cmd_bench(args, console):
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
     rows, failed, interrupted = [], [], False
     started = datetime.datetime.now(datetime.timezone.utc)
+    from plugin.bench import work_units
     with BenchProgress(console) as progress:
+        progress.plan(work_units(opts, len(refs) * len(builders)))
         for ref, builder in ((r, b) for r in refs for b in builders):
             try:
                 bench_scene(ref, dataclasses.replace(opts, builder=builder), progress, rows)

@@ -161,3 +161,21 @@ def test_results_are_on_disk_after_each_scene(tmp_path, monkeypatch):
               "--rays", "primary", "--configs", "baseline", "--json", str(out)])
     doc = json.loads(out.read_text())
     assert doc["partial"] is True and [r["scene"] for r in doc["runs"]] == ["hall:30000"]
+
+
+def test_malformed_scene_prints_the_error_alone(tmp_path, capsys):
+    bad = tmp_path / "bad.xml"
+    bad.write_text('<scene version="3.0.0"><shape type="ply"')
+    assert main(["bench", str(bad), "--res", "8x6", "--spp2", "1", "--repeats", "1"]) == 1
+    out = capsys.readouterr().out
+    assert "bad.xml" in out and "failed" in out
+    assert "MRays/s" not in out and "travlab 0" not in out        # no (empty) results table
+
+
+def test_bench_help_explains_the_columns_and_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    out = capsys.readouterr().out
+    for text in ("max rel t err", "hit agree", "tri agree", "default: primary,ao,diffuse",
+                 "default: 32", "default: 1048576"):
+        assert text in " ".join(out.split()), text

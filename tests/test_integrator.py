@@ -348,3 +348,10 @@ def test_heatmap_labels_fit_at_any_size(size):
     for text in fig.texts + fig.axes[1].get_yticklabels():
         e = text.get_window_extent(canvas.get_renderer())
         assert e.x0 >= box.x0 and e.x1 <= box.x1 and e.y0 >= box.y0 and e.y1 <= box.y1, (text.get_text(), e, box)
+
+
+def test_example_scene_loads_from_any_directory(tmp_path, monkeypatch):
+    import scenes
+    monkeypatch.chdir(tmp_path)
+    scene = mi.load_file(str(scenes.EXAMPLE), resx=16, resy=12)
+    assert type(scene.integrator()).__name__ == "TraversalIntegrator"
