@@ -46,8 +46,9 @@ class TraversalConfig:
                            doc="node data through plain gathers or the texture unit")
     triangle_fetch: str = flag("gather", ("gather", "texture"),
                                doc="triangle data through plain gathers or the texture unit")
-    triangle_test: str = flag("woop", ("woop", "moller_trumbore", "watertight"),
-                              doc="ray-triangle test")
+    triangle_test: str = flag("auto", ("auto", "woop", "moller_trumbore", "watertight"),
+                              doc="ray-triangle test; auto: woop where its error bound is small "
+                              "for the scene, else moller_trumbore (README, Limits)")
     stack_size: int = flag(64, tune=False, doc="per-lane traversal stack entries (2..1024); "
                            "the tree's depth must fit")
 

@@ -2,27 +2,35 @@
 
 from __future__ import annotations
 
+import warnings
+
 import drjit as dr
 
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
 from .layout import LAYOUTS
 from .memory import check_trace_memory
+from .precision import WOOP_MAX_RATIO
 from .rays.buffers import Hits, Rays
 from .kernels.cwbvh8 import trace_cwbvh8
 from .kernels.if_if import trace_if_if
 from .kernels.while_while import trace_while_while
 
 
-def canonical_rays(rays: Rays):
+def canonical_rays(rays: Rays, origin=(0.0, 0.0, 0.0)):
     """(o, d, tmin, tmax, valid) with the values the kernels rely on.
 
-    -0.0 in origins becomes +0.0; tmin is clamped to +0 (rays start at the origin at
-    the earliest). A ray with a non-finite origin or direction, a zero direction, a NaN
-    tmin or tmax, or tmax <= tmin is invalid: it returns a miss without traversal.
+    Origins are shifted into the BVH's frame (``origin``, build/frame.py: one float32
+    rounding, none where the origin is near the scene) and -0.0 in them becomes +0.0; tmin
+    is clamped to +0 (rays start at the origin at the earliest). A ray with a non-finite
+    origin or direction, a zero direction, a NaN tmin or tmax, or tmax <= tmin is invalid:
+    it returns a miss without traversal.
     """
     t = backend()
-    o = t.Array3f(rays.o) + 0.0
+    o = t.Array3f(rays.o)
+    if any(origin):
+        o = o - t.Array3f(*(float(c) for c in origin))
+    o = o + 0.0
     d = t.Array3f(rays.d)
     tmin = dr.select(rays.tmin > 0.0, t.Float(rays.tmin), 0.0)
     tmax = t.Float(rays.tmax)
@@ -45,9 +53,9 @@ def check_accel(accel, cfg: TraversalConfig):
                          f"(needs stack_size >= {accel.depth + 1})")
 
 
-def prepare_rays(rays: Rays):
-    """canonical_rays, evaluated: the input of launch()."""
-    prepared = canonical_rays(rays)
+def prepare_rays(rays: Rays, origin=(0.0, 0.0, 0.0)):
+    """canonical_rays, evaluated: the input of launch() (``origin``: the accel's)."""
+    prepared = canonical_rays(rays, origin)
     dr.eval(*prepared)
     return prepared
 
@@ -61,8 +69,25 @@ KERNELS = {
 }
 
 
+def resolve_test(cfg: TraversalConfig, accel) -> TraversalConfig:
+    """``cfg`` with ``triangle_test="auto"`` replaced by the test for ``accel``'s scene: Woop
+    where its error bound is small enough there (precision.WOOP_MAX_RATIO), else
+    Möller–Trumbore. An explicit ``woop`` beyond the bound warns, once per accel."""
+    ratio = getattr(accel, "woop_ratio", 0.0)
+    if cfg.triangle_test == "auto":
+        return cfg.replace(triangle_test="woop" if ratio <= WOOP_MAX_RATIO else "moller_trumbore")
+    if cfg.triangle_test == "woop" and ratio > WOOP_MAX_RATIO and not getattr(accel, "_woop_warned", False):
+        accel._woop_warned = True
+        warnings.warn(f"triangle_test=woop on a scene where its error bound is {ratio:.2g} of the median "
+                      f"triangle's smallest altitude (above {WOOP_MAX_RATIO:g}; README, Limits): rays "
+                      "crossing within that share of an edge may get wrong hits; triangle_test=auto "
+                      "uses moller_trumbore here", RuntimeWarning, stacklevel=3)
+    return cfg
+
+
 def launch(accel, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
     """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
+    cfg = resolve_test(cfg, accel)
     out = KERNELS[cfg.layout, cfg.loop](accel, prepared, cfg, any_hit, stats)
     dr.eval(out)
     return out
@@ -80,7 +105,7 @@ def trace(accel, rays: Rays, config: TraversalConfig | str = "baseline",
     cfg = config if isinstance(config, TraversalConfig) else parse_config_spec(config)
     check_accel(accel, cfg)
     check_trace_memory(len(rays), stats=stats)
-    prepared = prepare_rays(rays)
+    prepared = prepare_rays(rays, accel.origin)
     hitT, hitAddr, counters = launch(accel, prepared, cfg, any_hit, stats)
     hits = finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr)
     hits.stats = counters

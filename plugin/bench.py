@@ -189,6 +189,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
     rows = [] if rows is None else rows
     common = {"scene": ref.name, "triangles": data.soup.n_triangles, "builder": opts.builder,
               "build_seconds": data.build_seconds, "bvh": data.bvh.stats(),
+              "woop_error_ratio": data.accel(dk.TraversalConfig()).woop_ratio,
               "resolution": list(setup.resolution),
               "skipped_shapes": data.soup.skipped, "nonfinite_shapes": data.soup.nonfinite}
     for ray_type in opts.ray_types:
@@ -227,7 +228,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
                     agree.add_closest(h["hit"], h["tri"], h["t"], m["hit"], m["tri"], m["t"])
             rows.append({
                 **common, "ray_type": ray_type, "config": name, "flags": cfg.flags(),
-                "rays": n_rays,
+                "triangle_test_used": ours.triangle_test, "rays": n_rays,
                 "mrays_per_s": n_rays / (ms * 1e3) if ms > 0 else None,
                 "mitsuba_mrays_per_s": n_rays / (mi_ms * 1e3) if mi_ms > 0 else None,
                 "kernel_ms": ms, "mitsuba_kernel_ms": mi_ms if opts.mitsuba else None,

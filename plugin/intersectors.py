@@ -16,7 +16,7 @@ import numpy as np
 import drjit_kernels as dk
 from drjit_kernels import NO_HIT
 from drjit_kernels.kernels.lane_state import COUNTERS
-from drjit_kernels.trace import finish_hits, launch, prepare_rays
+from drjit_kernels.trace import finish_hits, launch, prepare_rays, resolve_test
 
 from .mitsuba_trace import mitsuba_any, mitsuba_closest
 
@@ -47,9 +47,11 @@ class TravlabIntersector(Intersector):
         self.accel = scene.accel(cfg)
         #: a scene without triangles: every ray misses, no kernel runs (and no work is counted).
         self.empty = scene.soup.n_triangles == 0
+        #: the triangle test that runs (``auto`` resolved for this scene).
+        self.triangle_test = resolve_test(cfg, self.accel).triangle_test
 
     def prepare(self, rays):
-        return prepare_rays(rays)
+        return prepare_rays(rays, self.accel.origin)
 
     def launch(self, prepared, any_hit: bool, stats: bool = False):
         if self.empty:

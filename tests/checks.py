@@ -72,7 +72,7 @@ def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
     assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all()
     assert (bvh.lo <= bvh.hi).all()
 
-    v = np.asarray(vertices, np.float32)
+    v = np.asarray(vertices, np.float32) - np.asarray(bvh.origin, np.float32)   # the BVH's frame
     f = np.asarray(faces, np.int64)
     finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
     assert bvh.n_triangles == len(f)
@@ -131,7 +131,7 @@ def check_clipped_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
     n = bvh.n_nodes
     assert bvh.lo.dtype == bvh.hi.dtype == np.float32 and bvh.prim_index.dtype == np.uint32
     assert np.isfinite(bvh.lo).all() and np.isfinite(bvh.hi).all() and (bvh.lo <= bvh.hi).all()
-    v = np.asarray(vertices, np.float32)
+    v = np.asarray(vertices, np.float32) - np.asarray(bvh.origin, np.float32)   # the BVH's frame
     f = np.asarray(faces, np.int64)
     finite = np.isfinite(v).all(axis=1)[f].all(axis=1) if len(f) else np.zeros(0, bool)
     assert bvh.n_triangles == len(f) and bvh.excluded == int((~finite).sum())

@@ -82,7 +82,7 @@ def check_wide(wide: WideBVH, bvh: BVH, width=8, max_leaf=3, node_cost=1.0, prim
         assert prims.size <= binary.size
 
     if prims.size:
-        corners = bvh.vertices[bvh.faces[prims]]
+        corners = (bvh.vertices - np.asarray(bvh.origin, np.float32))[bvh.faces[prims]]   # the BVH's frame
         tlo, thi = corners.min(axis=1), corners.max(axis=1)
         blo, bhi = wide.child_lo[rows, cols][owner], wide.child_hi[rows, cols][owner]
         if bvh.builder == "sbvh":

@@ -131,7 +131,7 @@ def test_bad_properties_name_the_property(props, fragments):
 
 
 def test_bad_property_in_xml():
-    with pytest.raises(RuntimeError, match=r"'triangle_test' = 'plucker' is invalid; valid values: woop"):
+    with pytest.raises(RuntimeError, match=r"'triangle_test' = 'plucker' is invalid; valid values: auto, woop"):
         small_scene('<string name="triangle_test" value="plucker"/>')
 
 

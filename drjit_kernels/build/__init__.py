@@ -16,6 +16,7 @@ from .binned import build_sah
 from .sbvh import build_sbvh
 from .sweep import build_sweep
 from .bvh import BVH
+from .frame import frame_origin, to_frame
 from ..memory import check_build_memory
 
 BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
@@ -83,6 +84,9 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
           drop_nonfinite: bool = False, **options) -> BVH:
     """Build (or load from the disk cache) a BVH over triangles ``faces`` of ``vertices``.
 
+    The tree lives in the frame of build/frame.py (``bvh.origin``; boxes relative to it);
+    ``bvh.vertices`` keep the input, which pack() shifts the same way.
+
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
     options, and stored after a build; a cached BVH has ``cached=True``, the original
@@ -107,7 +111,9 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
             return _with_mesh(bvh, vertices, faces)
     check_build_memory(faces.shape[0], builder)
-    bvh = BUILDERS[builder](vertices, faces, progress=progress, **options)
+    origin = frame_origin(vertices)
+    bvh = BUILDERS[builder](to_frame(vertices, origin), faces, progress=progress, **options)
+    bvh.origin = tuple(float(x) for x in origin)
     if key is not None:
         try:
             build_cache.store(key, bvh)

@@ -36,6 +36,7 @@ class BVH:
     load_seconds: float = 0.0    # time to find and load it from the disk cache (0 if built)
     cached: bool = False
     excluded: int = 0       # input triangles left out (non-finite vertices)
+    origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): boxes are relative to it
     vertices: np.ndarray | None = field(default=None, repr=False)  # the input, for pack()
     faces: np.ndarray | None = field(default=None, repr=False)
 
@@ -70,6 +71,7 @@ class BVH:
             "load_seconds": float(self.load_seconds),
             "cached": bool(self.cached),
             "excluded_triangles": int(self.excluded),
+            "frame_origin": [float(x) for x in self.origin],
         }
 
 

@@ -24,11 +24,11 @@ import numpy as np
 
 from .bvh import BVH
 
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 """Bump whenever a builder's output changes, so that stale entries are never hit."""
 
 _ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")
-_FIELDS = ("n_triangles", "builder", "options", "sah_cost", "depth", "build_seconds", "excluded")
+_FIELDS = ("n_triangles", "builder", "options", "sah_cost", "depth", "build_seconds", "excluded", "origin")
 
 
 def cache_dir() -> Path:
@@ -128,5 +128,6 @@ def load(key: str) -> BVH | None:
     finally:
         fh.close()
     bvh.cached = True
+    bvh.origin = tuple(bvh.origin)
     bvh.load_seconds = perf_counter() - t0
     return bvh

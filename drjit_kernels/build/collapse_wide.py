@@ -27,6 +27,7 @@ from time import perf_counter
 import numpy as np
 
 from .bvh import BVH
+from .frame import to_frame
 from .sah import SahCost, surface_area
 
 EMPTY, INNER, LEAF = 0, 1, 2
@@ -90,7 +91,8 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
 
     Wide nodes are numbered top-down (a parent before its children). A leaf child
     holds the distinct triangles of its binary subtree, so an SBVH triangle clipped
-    into sibling leaves is tested once. ``vertices``/``faces`` (default ``bvh.vertices``/``bvh.faces``) are needed only
+    into sibling leaves is tested once. ``vertices``/``faces`` (default ``bvh.vertices``/``bvh.faces``,
+    the input's coordinates, shifted here into the BVH's frame) are needed only
     when some leaf holds more than ``max_leaf`` references. ``progress(done, total)``
     is called once per binary level of each pass.
     """
@@ -103,7 +105,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
         wide.sah_cost = float(node_cost)
     else:
         tree = _split_large_leaves(bvh, max_leaf,
-                                   bvh.vertices if vertices is None else vertices,
+                                   to_frame(bvh.vertices if vertices is None else vertices, bvh.origin),
                                    bvh.faces if faces is None else faces)
         levels = _levels(tree["left"], tree["right"])
         total = 2 * tree["left"].shape[0]

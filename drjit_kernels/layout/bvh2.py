@@ -24,6 +24,7 @@ import numpy as np
 
 from ..backend import backend, upload
 from ..build.bvh import BVH
+from ..build.frame import to_frame, woop_error_ratio
 from .fetch import FetchSources
 from ..memory import bvh2_bytes, check_pack_memory
 from .woop import TERMINATOR_BITS, triangle_records
@@ -47,6 +48,8 @@ class Bvh2(FetchSources):
     index_stride: int = 1  # float4 slots per tri_index entry
     _textures: dict = None
     node_step: object = None   # the kernels' node visit; None: the layout's own
+    origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
+    woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
 
     @property
     def bytes(self) -> dict:
@@ -123,7 +126,8 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
 
 
 def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64) -> Bvh2:
-    """Upload ``bvh`` in the bvh2 layout to the active backend.
+    """Upload ``bvh`` in the bvh2 layout to the active backend; ``vertices`` are the input's
+    (world) coordinates, the records are in the BVH's frame.
 
     Raises ValueError when the tree is deeper than a ``stack_size`` stack can hold
     (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry),
@@ -135,9 +139,11 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
                          f"{stack_size} entries (needs stack_size >= {bvh.depth + 1})")
     check_pack_memory(*bvh2_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the bvh2 layout")
-    nodes, tris, verts, tri_index = pack_arrays(bvh, vertices, faces)
+    local = to_frame(vertices, bvh.origin)
+    nodes, tris, verts, tri_index = pack_arrays(bvh, local, faces)
     t = backend()
     return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),
                 tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
                 n_triangles=int(bvh.n_triangles), depth=int(bvh.depth), stack_size=stack_size,
-                backend=t.name, bvh=bvh)
+                backend=t.name, bvh=bvh, origin=tuple(bvh.origin),
+                woop_ratio=woop_error_ratio(local, faces))

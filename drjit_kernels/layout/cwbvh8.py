@@ -35,6 +35,7 @@ import numpy as np
 from ..backend import backend, upload
 from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
+from ..build.frame import to_frame, woop_error_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
 from .woop import triangle_records
@@ -66,6 +67,8 @@ class Cwbvh8(FetchSources):
     index_stride: int = 3  # float4 slots per tri_index entry
     _textures: dict = None
     node_step: object = None   # the kernels' node visit; None: the layout's own
+    origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
+    woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
 
     @property
     def bytes(self) -> dict:
@@ -225,6 +228,7 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray):
 def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64,
                 wide: WideBVH | None = None) -> Cwbvh8:
     """Collapse ``bvh`` to 8 wide (SAH-optimal, Ylitie et al. Sec. 3.1) and upload it.
+    ``vertices`` are the input's (world) coordinates; the records are in the BVH's frame.
 
     Raises ValueError when the wide tree is deeper than a ``stack_size`` stack can hold
     (each wide level pushes at most one node group), and memory.InsufficientMemoryError
@@ -237,9 +241,11 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
     if wide.depth > stack_size - 1:
         raise ValueError(f"the 8-wide BVH has depth {wide.depth}, too deep for a traversal stack "
                          f"of {stack_size} entries (needs stack_size >= {wide.depth + 1})")
-    nodes, tris, verts, tri_index, _ = pack_arrays(wide, vertices, faces)
+    local = to_frame(vertices, bvh.origin)
+    nodes, tris, verts, tri_index, _ = pack_arrays(wide, local, faces)
     t = backend()
     return Cwbvh8(nodes=upload(nodes.reshape(-1), t.Float), tris=upload(tris.reshape(-1), t.Float),
                   verts=upload(verts.reshape(-1), t.Float), tri_index=upload(tri_index, t.UInt32),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
-                  depth=int(wide.depth), stack_size=stack_size, backend=t.name, bvh=bvh, wide=wide)
+                  depth=int(wide.depth), stack_size=stack_size, backend=t.name, bvh=bvh, wide=wide,
+                  origin=tuple(bvh.origin), woop_ratio=woop_error_ratio(local, faces))
