@@ -27,3 +27,9 @@ ERR = 64.0
 #: ``auto`` uses the Woop test where its bound at the scene's radius is at most this share of
 #: the median triangle's smallest altitude (frame.woop_error_ratio), else Möller–Trumbore.
 WOOP_MAX_RATIO = 1e-2
+
+#: the tests whose bound scales with the ray's distance to the triangle: their traversal uses
+#: the conservative box test (kernels/ray_box.py), whose error scales the same way; the fast
+#: one's grows with the frame's size, and would cull boxes, flat or a few float32 steps thick
+#: (a triangle in or near an axis plane), that the test itself would hit.
+CONSERVATIVE_BOX_TESTS = ("moller_trumbore", "watertight")

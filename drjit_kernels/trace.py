@@ -119,9 +119,10 @@ def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
     hit = hitAddr >= 0
     slot = t.UInt32(dr.select(hit, hitAddr, 0))
     v0, v1, v2 = (t.Array3f(dr.gather(t.Array4f, accel.verts, slot + k, hit).xyz) for k in range(3))
-    p = dr.fma(d, hitT, o)
-    # Mitsuba's convention: p = (1 - u - v) v0 + u v1 + v v2.
-    e1, e2, ep = v1 - v0, v2 - v0, p - v0
+    # Mitsuba's convention: p = (1 - u - v) v0 + u v1 + v v2. The hit point relative to v0 is
+    # formed from (o - v0), not from p, so that its error scales with the ray's distance to
+    # the triangle, as the vertex tests' own (precision.py), not with the frame's size.
+    e1, e2, ep = v1 - v0, v2 - v0, dr.fma(d, hitT, o - v0)
     d11, d12, d22 = dr.dot(e1, e1), dr.dot(e1, e2), dr.dot(e2, e2)
     dp1, dp2 = dr.dot(ep, e1), dr.dot(ep, e2)
     inv = dr.rcp(d11 * d22 - d12 * d12)

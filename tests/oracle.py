@@ -192,14 +192,37 @@ def segment_triangle_distance(p0, p1, v0, v1, v2):
     return np.where(through, 0.0, best)
 
 
+def coordinate_scale(test, O, v0, v1, v2, origin):
+    """S per (ray, triangle) of drjit_kernels/precision.py's statement, computed here from its
+    words: in the frame of ``origin``, for ``woop`` the largest coordinate magnitude of the ray
+    origin and the triangle; for the tests on vertices the larger of the ray origin's distance
+    to the first vertex and the longest edge, plus the ray origin's magnitude in the frame when
+    shifting it rounded it; for ``test=None`` (no particular test) the world-space scale of all
+    of them, the model used before the frame existed."""
+    c = np.asarray(origin, np.float64)
+    Ol = O - c
+    V = np.stack([v0, v1, v2]) - c                         # (3, 1, M, 3) frame coordinates
+    frame_size = np.abs(V).max(axis=(0, 3))                # (1, M)
+    if test is None:
+        return np.maximum(np.abs(O).max(-1), np.abs(np.stack([v0, v1, v2])).max(axis=(0, 3)))
+    if test == "woop":
+        return np.maximum(np.abs(Ol).max(-1), frame_size)
+    edges = np.stack([v1 - v0, v2 - v1, v0 - v2])
+    longest = np.abs(edges).max(axis=(0, 3))
+    rounded = (O.astype(np.float32) - np.asarray(origin, np.float32)).astype(np.float64) != Ol
+    return (np.maximum(np.abs(O - v0).max(-1), longest)
+            + np.where(rounded.any(-1), np.abs(Ol).max(-1), 0.0))
+
+
 class Crossings:
     """Every ray against every triangle in float64, with the uncertainty a float32 kernel has
     on each pair.
 
     For ray r and triangle j: ``t``, barycentrics ``b1, b2`` (Mitsuba's u, v) and ``margin``
     (the smallest barycentric, < 0 outside) of the ray's crossing with the triangle's plane.
-    Error model: a float32 kernel sees positions ERR * EPS32 * S off (``pos``), S the largest
-    coordinate of the ray origin and the triangle; the triangle's normal then tilts by pos / h
+    Error model: a float32 kernel sees positions ERR * EPS32 * S off (``pos``), S the coordinate
+    scale of the triangle ``test`` in the frame of ``origin`` (coordinate_scale; the stated
+    bounds of drjit_kernels/precision.py); the triangle's normal then tilts by pos / h
     (h: its smallest altitude), so the cosine between ray and normal is known only down to
     cos_lo = cos - pos / h. A pair with cos_lo <= 0 is GRAZING (the ray runs nearly in the
     plane, or the triangle is a sliver); otherwise t is known to ``dt = pos / (|d| cos_lo)``
@@ -212,7 +235,8 @@ class Crossings:
                   (j, t_kernel) when near and, unless grazing, |t_kernel - t| <= dt.
     """
 
-    def __init__(self, o, d, tmin, tmax, vertices, faces, exact=True, near=True):
+    def __init__(self, o, d, tmin, tmax, vertices, faces, exact=True, near=True, test=None,
+                 origin=(0.0, 0.0, 0.0)):
         self.o, self.d, self.tmin, self.tmax, self.valid = canonical_rays64(o, d, tmin, tmax)
         self.f = np.asarray(faces, np.int64).reshape(-1, 3)
         self.hittable, self.excluded, self.degenerate = triangle_classes(vertices, faces, exact)
@@ -238,7 +262,7 @@ class Crossings:
             dn = np.linalg.norm(D, axis=-1)
             cos = np.abs(np.sum(D * nrm[None], -1)) / (dn * area2[None])
             size = np.abs(np.stack([self.v0, self.v1, self.v2])).max(axis=(0, 2), initial=0)
-            self.pos = ERR * EPS32 * np.maximum(np.abs(O).max(-1), size[None])
+            self.pos = ERR * EPS32 * coordinate_scale(test, O, v0, v1, v2, origin)
             cos_lo = cos - self.pos / h[None]
             self.grazing = ~(cos_lo > 0) | ~np.isfinite(self.t)
             self.dt = np.where(self.grazing, np.inf, self.pos / (dn * cos_lo))

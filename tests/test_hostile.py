@@ -7,12 +7,15 @@ vertices; degenerate trees at the builders' depth limit.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import drjit_kernels as dk
+from drjit_kernels.trace import resolve_test
 from oracle import Crossings, any_hit_failures, closest_hit_failures
 
 N_RAYS = 1024     # fixed, so that every example reuses the same compiled kernels
@@ -40,7 +43,8 @@ F32 = np.float32
 
 
 def _name(cfg):
-    return f"{cfg.loop}/{cfg.triangle_test}/p{cfg.postpone}/imm{int(cfg.int_minmax)}/pers{int(cfg.persistent)}"
+    return (f"{cfg.layout}/{cfg.loop}/{cfg.triangle_test}/p{cfg.postpone}/imm{int(cfg.int_minmax)}"
+            f"/pers{int(cfg.persistent)}")
 
 
 # --- scenes --------------------------------------------------------------------------------------
@@ -203,9 +207,16 @@ def explain(x, r, j, h, what):
 
 
 def check_against_oracle(v, f, o, d, tmin, tmax, accel, configs=None):
-    x = Crossings(o, d, tmin, tmax, v, f)
+    """Every config's closest and any hits against the float64 crossings, each under the
+    stated bound of the triangle test that ran (in the accel's frame); returns the
+    crossings of the last one."""
     rays = dk.Rays.from_numpy(o, d, tmin, tmax)
+    oracles = {}
     for cfg in configs or configs_for(accel):
+        test = resolve_test(cfg, accel).triangle_test
+        if test not in oracles:
+            oracles[test] = Crossings(o, d, tmin, tmax, v, f, test=test, origin=accel.origin)
+        x = oracles[test]
         h = dk.trace(accel, rays, cfg).numpy()
         for reason, idx in closest_hit_failures(x, h["hit"], h["tri"], h["t"], h["u"], h["v"]).items():
             r = idx[0]
@@ -254,6 +265,148 @@ def test_hostile_scenes_and_rays_agree_with_float64(scene):
     assert (~x.valid).sum() >= 224                     # the invalid block stays invalid
     if (x.hittable & (x.sin > 0.05)).any():
         assert x.robust.any(axis=1).sum() >= 16        # the test exercises real hits
+
+
+# --- far from the origin (issue 13) --------------------------------------------------------------------
+
+
+def random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    return q * np.sign(np.diag(r))
+
+
+def far_scene(rng, n, size, offset, rotate, slivers, kind, spread=1.0):
+    """(vertices, faces): n triangles about ``size`` across in a cluster ``spread`` times a
+    few sizes wide, ``offset`` from the world origin (along a random direction, or one axis),
+    optionally rotated; ``slivers`` of them lie exactly in an axis plane (flat leaf boxes) or
+    a few float32 steps out of one."""
+    if kind == "mesh":        # a bumpy grid of shared vertices
+        k = max(2, int(np.sqrt(n / 2)) + 1)
+        g = np.stack(np.meshgrid(np.arange(k), np.arange(k), indexing="ij"), -1).reshape(-1, 2) * size
+        pts = np.concatenate([g, rng.normal(0, 0.3 * size, (len(g), 1))], 1)
+        quads = [(i * k + j, (i + 1) * k + j, i * k + j + 1, (i + 1) * k + j + 1)
+                 for i in range(k - 1) for j in range(k - 1)]
+        faces = np.array([f for a, b, c, e in quads for f in ((a, b, c), (c, b, e))])[:n]
+        tri = pts[faces]
+    else:
+        extent = spread * size * max(1.0, n ** (1 / 3))
+        tri = rng.uniform(-extent, extent, (n, 1, 3)) + rng.normal(0, size / 2, (n, 3, 3))
+    m = min(slivers, len(tri))
+    if m:
+        axis = rng.integers(0, 3, m)
+        plane = tri[np.arange(m), 0, axis]
+        tri[np.arange(m), :, axis] = plane[:, None]
+    if rotate:
+        tri = tri @ random_rotation(rng).T
+    direction = rng.normal(size=3) if rng.random() < 0.5 else np.eye(3)[rng.integers(0, 3)]
+    direction /= np.linalg.norm(direction)
+    v = (tri + offset * direction).astype(F32).reshape(-1, 3)
+    if m and not rotate:       # a few float32 steps out of the plane, for some of the slivers
+        steps = rng.integers(1, 4, (m, 3)) * (rng.random((m, 3)) < 0.5)
+        flat = v.reshape(-1, 3, 3)[:m]
+        ax = axis[:, None].repeat(3, 1)
+        vals = flat[np.arange(m)[:, None], np.arange(3)[None], ax]
+        flat[np.arange(m)[:, None], np.arange(3)[None], ax] = np.nextafter(
+            vals, np.where(steps > 0, np.inf, vals)).astype(F32)
+    return v, np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+
+
+def near_surface_rays(rng, v, f, o, d):
+    """Overwrite rays (o, d) in place with short ones: from 1% to 100% of a triangle's size
+    off its plane (and as far sideways), aimed at a point well inside it, as secondary rays
+    leave a surface towards a small neighbour."""
+    tri = v[f.astype(np.int64)].astype(np.float64)
+    k = len(o)
+    pick = tri[rng.integers(0, len(tri), k)]
+    w = rng.dirichlet([4, 4, 4], k)
+    target = np.einsum("kj,kjc->kc", w, pick)
+    n = np.cross(pick[:, 1] - pick[:, 0], pick[:, 2] - pick[:, 0])
+    size = np.linalg.norm(pick[:, 1] - pick[:, 0], axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.nan_to_num(n)
+    away = np.exp(rng.uniform(np.log(0.01), 0.0, (k, 1))) * size
+    start = target + away * (n * rng.choice([-1.0, 1.0], (k, 1)) + rng.normal(0, 0.5, (k, 3)))
+    o[:] = start.astype(F32)
+    d[:] = (target - o).astype(F32)
+
+
+far_scenes = st.fixed_dictionaries({
+    "n": st.integers(1, 40),
+    "seed": st.integers(0, 2 ** 31),
+    "size": st.sampled_from([1e-2, 1e-1, 1.0, 1e2]),
+    "offset": st.sampled_from([1e2, 1e3, 1e4, 1e5, 1e6]),
+    "rotate": st.booleans(),
+    "slivers": st.integers(0, 10),
+    "kind": st.sampled_from(["soup", "mesh"]),
+    "spread": st.sampled_from([1.0, 1.0, 1e3, 1e5]),
+    "builder": st.sampled_from(["sah", "sbvh"]),
+})
+
+
+@settings(deadline=None, derandomize=True, max_examples=60,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(scene=far_scenes)
+@example(scene=dict(n=40, seed=5, size=1e-1, offset=1e5, rotate=True, slivers=0, kind="soup",
+                    spread=1.0, builder="sah"))     # issue 13's georeferenced city
+@example(scene=dict(n=30, seed=6, size=1e-2, offset=1e6, rotate=False, slivers=10, kind="mesh",
+                    spread=1.0, builder="sbvh"))
+@example(scene=dict(n=40, seed=7, size=1e-2, offset=1e2, rotate=False, slivers=10, kind="soup",
+                    spread=1e5, builder="sah"))     # tiny axis-plane triangles in a huge sparse scene
+@pytest.mark.slow
+def test_far_from_the_origin_every_test_within_its_bound(scene):
+    rng = np.random.default_rng(scene["seed"])
+    v, f = far_scene(rng, scene["n"], scene["size"], scene["offset"], scene["rotate"], scene["slivers"],
+                     scene["kind"], scene.get("spread", 1.0))
+    o, d, tmin, tmax = hostile_rays(np.random.default_rng(scene["seed"] + 1), v, f)
+    near_surface_rays(np.random.default_rng(scene["seed"] + 2), v, f, o[:128], d[:128])
+    bvh = dk.build(v, f, builder=scene["builder"], cache=False)
+    explicit = [dk.TraversalConfig(layout=layout, loop=loop, triangle_test=test)
+                for layout in ("bvh2", "cwbvh8") for loop in LOOPS for test in TESTS]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # woop beyond its bound: warned, still checked
+        for accel in both_layouts(bvh):
+            x = check_against_oracle(v, f, o, d, tmin, tmax, accel,
+                                     [c for c in explicit if c.layout == accel.layout]
+                                     + [dk.TraversalConfig(layout=accel.layout, int_minmax=True)])
+    # Where the triangles span at least 1000 float32 steps of their position, the test
+    # exercises real hits (smaller ones are rounded to slivers or points by the input itself).
+    if scene["size"] >= 1000 * scene["offset"] * 2.0 ** -23 and (x.hittable & (x.sin > 0.05)).any():
+        assert x.robust.any(axis=1).sum() >= 16
+
+
+@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
+def test_small_axis_plane_triangles_in_a_large_scene(layout):
+    """Issue 13's flat boxes: right triangles 0.01 across, each in an axis plane (two edges on
+    its box's faces), spread over 1e4 (too wide for a frame shift); short rays aimed 1e-4 and
+    1e-3 inside those edges. Every test must find every crossing its bound says it must: the
+    vertex tests traverse with the conservative box test (the fast one's error, 1e4 * 2^-24,
+    is 3% of a triangle: it culled a third of these crossings)."""
+    rng = np.random.default_rng(1)
+    n, size, k = 200, 0.01, N_RAYS
+    centres = rng.uniform(-5e3, 5e3, (n, 3))
+    axis = rng.integers(0, 3, n)
+    tri = np.repeat(centres[:, None], 3, axis=1)
+    tri[np.arange(n), 1, (axis + 1) % 3] += size
+    tri[np.arange(n), 2, (axis + 2) % 3] += size
+    v = tri.astype(F32).reshape(-1, 3)
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    j = rng.integers(0, n, k)
+    t = v.reshape(-1, 3, 3)[j].astype(np.float64)
+    b1, b2 = rng.choice([1e-4, 1e-3, 0.3], k), rng.uniform(1e-4, 0.5, k)
+    swap = rng.random(k) < 0.5
+    b1, b2 = np.where(swap, b2, b1), np.where(swap, b1, b2)
+    p = t[:, 0] + b1[:, None] * (t[:, 1] - t[:, 0]) + b2[:, None] * (t[:, 2] - t[:, 0])
+    normal = np.eye(3)[axis[j]] * rng.choice([-1.0, 1.0], (k, 1))
+    o = (p + normal * 0.5 * size + rng.normal(0, 0.3 * size, (k, 3))).astype(F32)
+    d = (p - o).astype(F32)
+    bvh = dk.build(v, f, cache=False)
+    assert bvh.origin == (0.0, 0.0, 0.0)
+    accel = dk.pack(bvh, layout=layout)
+    configs = [dk.TraversalConfig(layout=layout, loop=loop, triangle_test=test, int_minmax=imm)
+               for loop in LOOPS for test in ("moller_trumbore", "watertight") for imm in (False, True)]
+    x = check_against_oracle(v, f, o, d, np.zeros(k, F32), np.full(k, np.inf, F32), accel, configs)
+    assert x.robust.any(axis=1).sum() > 0.9 * k
 
 
 # --- watertight: closed meshes and shared edges ----------------------------------------------------

@@ -26,6 +26,7 @@ import drjit as dr
 import plugin
 from drjit_kernels.backend import backend
 from drjit_kernels.layout.cwbvh8 import WIDTH
+from drjit_kernels.precision import CONSERVATIVE_BOX_TESTS
 from drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
 from drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
 from plugin.bench import BenchOptions, bench_scene, prepare_scene
@@ -61,7 +62,7 @@ def visit_magic(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
     t = backend()
     UInt32, Int32 = t.UInt32, t.Int32
     idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
-    o = ray.o if cfg.triangle_test == "watertight" else None
+    o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
     n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, nearw, farw = \
         fetch_wide_node(nodes, nodeIdx, idir, ray.ood)
     adj_idir_hi = [adj_idir[a] * (1.0 / 256.0) for a in range(3)]   # for byte 1, read x256

@@ -8,6 +8,7 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.fetch import fetch4
+from ..precision import CONSERVATIVE_BOX_TESTS
 from .lane_state import ENTRYPOINT_SENTINEL
 from .ray_box import intersect_children
 
@@ -40,15 +41,15 @@ def pop(stack, stackPtr):
 
 def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
     """(near, far, both, neither): the child to go to next, the one to push when both are
-    hit, and which of the two cases holds. The watertight test's traversal uses the
-    conservative box test (ray_box)."""
+    hit, and which of the two cases holds. The tests on vertices traverse with the
+    conservative box test (ray_box; precision.CONSERVATIVE_BOX_TESTS)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
     n0 = fetch4(nodes, addr, active)
     n1 = fetch4(nodes, addr + 1, active)
     n2 = fetch4(nodes, addr + 2, active)
     n3 = fetch4(nodes, addr + 3, active)
-    o = ray.o if cfg.triangle_test == "watertight" else None
+    o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
     c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, ray.idir, ray.ood, ray.tmin, hitT,
                                                     cfg.int_minmax, o)
     traverseChild0 = c0max >= c0min

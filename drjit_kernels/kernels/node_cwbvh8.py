@@ -18,6 +18,7 @@ import drjit as dr
 from ..backend import backend
 from ..layout.fetch import fetch4
 from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
+from ..precision import CONSERVATIVE_BOX_TESTS
 from .ray_box import CONSERVATIVE, vmax, vmin
 
 
@@ -105,14 +106,15 @@ def visit_wide_node(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False)
     Each quantised plane is ``byte * scale * idir + (p - o) * idir``, one int-to-float
     conversion and one FMA (on the H100, ptxas turns the byte extraction and conversion
     into fewer instructions than a magic-number float trick needs: results/cuda/
-    cwbvh8_variants.json, "convert" is this form). For the watertight test the box test
-    is conservative, as ray_box's: each plane ``p + q * scale`` is
+    cwbvh8_variants.json, "convert" is this form). For the tests on vertices
+    (precision.CONSERVATIVE_BOX_TESTS) the box test is conservative, as ray_box's: each plane
+    ``p + q * scale`` is
     formed in float32 (it still encloses the real box, rounding being monotonic), its slab
     distance is ``(plane - o) * idir``, and the far end is widened by CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
     idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
-    o = ray.o if cfg.triangle_test == "watertight" else None
+    o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
     n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, near, far = \
         fetch_wide_node(nodes, nodeIdx, idir, ray.ood)
     if o is None:

@@ -11,8 +11,9 @@ so a wrong negative intermediate never changes the decision. That needs tmin to 
 not -0.0 (INT_MIN as an int), and no -0.0 slab distances: the kernel clamps tmin to +0,
 and origins and stored bounds carry no -0.0, which rules them out.
 
-Conservative mode (the watertight test's traversal, Woop et al. 2013 Sec. 5 after Ize
-2013): slab distances are ``(bound - o) * idir``, each within 3 roundings of its exact
+Conservative mode (the traversal of the tests on vertices, precision.CONSERVATIVE_BOX_TESTS;
+Woop et al. 2013 Sec. 5 after Ize 2013): slab distances are ``(bound - o) * idir``, each
+within 3 roundings of its exact
 value relative to itself, and the far end of every span is widened by CONSERVATIVE
 (>= 1 + 2 gamma_3, with room for CUDA's approximate reciprocal), so a box the ray only
 touches, e.g. at the corner where it crosses a shared vertex, is never culled by rounding.
