@@ -26,11 +26,40 @@ from pathlib import Path
 def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        env = {**os.environ, "PYTHONPATH": str(tree.resolve()), "TRAVLAB_CACHE": str(cache)}
+        path = os.pathsep.join(p for p in (str(tree.resolve()), os.environ.get("PYTHONPATH", "")) if p)
+        env = {**os.environ, "PYTHONPATH": path, "TRAVLAB_CACHE": str(cache)}
         cmd = [sys.executable, "-c", "import sys; from plugin.cli import main; sys.exit(main())",
                "bench", *bench_args, "--json", str(out)]
         subprocess.run(cmd, env=env, check=True, cwd=tmp)
         return json.loads(out.read_text())
+
+
+def summary(docs: dict, labels, trees, bench_args, rounds: int) -> dict:
+    """The result document of the runs so far: every run, and per row each tree's MRays/s,
+    Mitsuba's, the hits, and the second tree's median over the first's."""
+    rows = {}
+    for label in labels:
+        for doc in docs[label]:
+            for run in doc["runs"]:
+                key = (run["scene"], run["ray_type"], run["config"])
+                row = rows.setdefault(key, {"scene": key[0], "ray_type": key[1], "config": key[2],
+                                            "flags": run["flags"], "rays": run["rays"]})
+                row.setdefault(f"{label}_mrays_per_s", []).append(run["mrays_per_s"])
+                row.setdefault(f"{label}_mitsuba_mrays_per_s", []).append(run["mitsuba_mrays_per_s"])
+                row.setdefault(f"{label}_hit_agreement", []).append(run["hit_agreement"])
+                row.setdefault(f"{label}_hits", []).append(run.get("hits"))
+    a, b = labels
+    for row in rows.values():
+        if row.get(f"{a}_mrays_per_s") and row.get(f"{b}_mrays_per_s"):
+            ma = statistics.median(x for x in row[f"{a}_mrays_per_s"] if x)
+            mb = statistics.median(x for x in row[f"{b}_mrays_per_s"] if x)
+            row[f"{b}_over_{a}"] = mb / ma
+            row["same_hits"] = len(set(row[f"{a}_hits"] + row[f"{b}_hits"])) == 1
+    first = docs[a][0]
+    return {"what": f"same-run benchmark of two source trees, alternating, {rounds} round(s)",
+            "labels": list(labels), "trees": [str(t) for t in trees], "bench_args": bench_args,
+            "device": first["device"], "variant": first["variant"],
+            "travlab_version": first["travlab_version"], "rounds": docs, "rows": list(rows.values())}
 
 
 def main(argv=None) -> int:
@@ -51,31 +80,11 @@ def main(argv=None) -> int:
         for label, tree in zip(labels, trees):
             print(f"round {r + 1}/{args.rounds}: {label} ({tree})", flush=True)
             docs[label].append(run_bench(tree, bench_args, cache))
-
-    rows = {}
-    for label in labels:
-        for rnd, doc in enumerate(docs[label]):
-            for run in doc["runs"]:
-                key = (run["scene"], run["ray_type"], run["config"])
-                row = rows.setdefault(key, {"scene": key[0], "ray_type": key[1], "config": key[2],
-                                            "flags": run["flags"], "rays": run["rays"]})
-                row.setdefault(f"{label}_mrays_per_s", []).append(run["mrays_per_s"])
-                row.setdefault(f"{label}_mitsuba_mrays_per_s", []).append(run["mitsuba_mrays_per_s"])
-                row.setdefault(f"{label}_hit_agreement", []).append(run["hit_agreement"])
-                row.setdefault(f"{label}_hits", []).append(run.get("hits"))
+            doc = summary(docs, labels, trees, bench_args, args.rounds)
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(doc, indent=1))     # after each run: a kill keeps them
+    rows = {(r["scene"], r["ray_type"], r["config"]): r for r in doc["rows"]}
     a, b = labels
-    for row in rows.values():
-        ma = statistics.median(x for x in row[f"{a}_mrays_per_s"] if x)
-        mb = statistics.median(x for x in row[f"{b}_mrays_per_s"] if x)
-        row[f"{b}_over_{a}"] = mb / ma
-        row["same_hits"] = len(set(row[f"{a}_hits"] + row[f"{b}_hits"])) == 1
-    first = docs[a][0]
-    doc = {"what": f"same-run benchmark of two source trees, alternating {args.rounds} rounds",
-           "labels": labels, "trees": [str(t) for t in trees], "bench_args": bench_args,
-           "device": first["device"], "variant": first["variant"],
-           "travlab_version": first["travlab_version"], "rounds": docs, "rows": list(rows.values())}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=1))
     print(f"{'scene':16s} {'rays':8s} {'config':40s} {a:>9s} {b:>9s} {b}/{a}  same hits")
     for row in rows.values():
         print(f"{row['scene']:16s} {row['ray_type']:8s} {row['config']:40s} "
