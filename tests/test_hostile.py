@@ -405,6 +405,7 @@ def test_small_axis_plane_triangles_in_a_large_scene(layout):
     accel = dk.pack(bvh, layout=layout)
     configs = [dk.TraversalConfig(layout=layout, loop=loop, triangle_test=test, int_minmax=imm)
                for loop in LOOPS for test in ("moller_trumbore", "watertight") for imm in (False, True)]
+    configs += [dk.TraversalConfig(layout=layout, triangle_test="moller_trumbore", persistent=True)]
     x = check_against_oracle(v, f, o, d, np.zeros(k, F32), np.full(k, np.inf, F32), accel, configs)
     assert x.robust.any(axis=1).sum() > 0.9 * k
 
