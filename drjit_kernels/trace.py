@@ -8,7 +8,9 @@ import drjit as dr
 
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
+from .kernels.analytic import analytic_uv
 from .layout import LAYOUTS
+from .layout.woop import ANALYTIC_MARK
 from .memory import check_trace_memory
 from .precision import WOOP_MAX_RATIO
 from .rays.buffers import Hits, Rays
@@ -113,8 +115,9 @@ def trace(accel, rays: Rays, config: TraversalConfig | str = "baseline",
 
 
 def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
-    """Hits from a kernel's (hitT, hitAddr): triangle ids, and barycentrics from the raw
-    vertices at the kernel's t (the same for every triangle test)."""
+    """Hits from a kernel's (hitT, hitAddr): primitive ids, and barycentrics from the raw
+    vertices at the kernel's t (the same for every triangle test), or an analytic
+    primitive's (u, v)."""
     t = backend()
     hit = hitAddr >= 0
     slot = t.UInt32(dr.select(hit, hitAddr, 0))
@@ -128,6 +131,11 @@ def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
     inv = dr.rcp(d11 * d22 - d12 * d12)
     u = (d22 * dp1 - d12 * dp2) * inv
     v = (d11 * dp2 - d12 * dp1) * inv
+    if accel.prims is not None:       # analytic primitives: Mitsuba's (u, v) of each shape
+        r0 = dr.gather(t.Array4f, accel.verts, slot, hit)
+        analytic = hit & (r0.x == ANALYTIC_MARK)
+        ua, va = analytic_uv(accel.prims, t.UInt32(r0.z), o, d, hitT)
+        u, v = dr.select(analytic, ua, u), dr.select(analytic, va, v)
     index = slot // accel.index_stride if accel.index_stride > 1 else slot
     tri = dr.select(hit, dr.gather(t.UInt32, accel.tri_index, index, hit), 0xFFFFFFFF)
     out = Hits(t=dr.select(hit, hitT, dr.inf), tri=tri, u=dr.select(hit, u, 0.0),

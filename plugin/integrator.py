@@ -322,7 +322,8 @@ def _make_class():
                     stats[k][order] += a
                 hi = np.flatnonzero(hit)
                 if self.rays == "primary":
-                    value[order[hi]] += np.abs(np.sum(data.unit_normals[tri[hi]] * d[hi], axis=1))
+                    points = o[hi] + d[hi] * t[hi, None].astype(np.float64)
+                    value[order[hi]] += np.abs(np.sum(data.hit_normals(tri[hi], points, unit=True) * d[hi], axis=1))
                     continue
                 film_pixel = (order // w + oy) * fw + order % w + ox
                 keys = (film_pixel.astype(np.uint64) + np.uint64(fw * fh) * np.uint64(s + spp * seed)) \

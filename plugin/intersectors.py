@@ -46,7 +46,7 @@ class TravlabIntersector(Intersector):
         self.scene, self.cfg = scene, cfg
         self.accel = scene.accel(cfg)
         #: a scene without triangles: every ray misses, no kernel runs (and no work is counted).
-        self.empty = scene.soup.n_triangles == 0
+        self.empty = scene.soup.n_primitives == 0
         #: the triangle test that runs (``auto`` resolved for this scene).
         self.triangle_test = resolve_test(cfg, self.accel).triangle_test
 
@@ -88,7 +88,7 @@ class MitsubaIntersector(Intersector):
             return {"hit": np.array(raw)}
         t, shape, prim_index, valid = raw
         soup = self.scene.soup
-        if soup.n_triangles:
+        if soup.n_primitives:
             tri = np.array(dr.select(valid, soup.global_ids(shape, prim_index), NO_HIT))
         else:
             tri = np.full(dr.width(valid), NO_HIT, np.uint32)

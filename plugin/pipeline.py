@@ -70,11 +70,24 @@ class PreparedScene:
         check_accel(self.accels[key], cfg)
         return self.accels[key]
 
+    def hit_normals(self, ids, points, unit: bool = False) -> np.ndarray:
+        """(N, 3) float64 geometric normals at hit ``points`` on primitives ``ids``: a
+        triangle's (normals, or unit_normals with ``unit``), an analytic primitive's at the
+        point (unit)."""
+        ids = np.asarray(ids, np.int64)
+        m = self.soup.n_triangles
+        tri = ids < m
+        out = np.empty((len(ids), 3))
+        out[tri] = (self.unit_normals if unit else self.normals)[ids[tri]]
+        if (~tri).any():
+            out[~tri] = self.soup.analytic.normals(ids[~tri] - m, np.asarray(points, np.float64)[~tri])
+        return out
+
     def secondary_rays(self, points, tri, view_dirs, keys, per_hit: int):
         """(origins, directions, hit index) of ``per_hit`` AO/diffuse rays from each hit at
-        ``points`` on triangles ``tri`` seen along ``view_dirs``; ``keys`` seed each hit's
+        ``points`` on primitives ``tri`` seen along ``view_dirs``; ``keys`` seed each hit's
         rotation (drjit_kernels.rays.secondary)."""
-        return secondary_rays(points, self.normals[tri], view_dirs, keys, per_hit, *self.box)
+        return secondary_rays(points, self.hit_normals(tri, points), view_dirs, keys, per_hit, *self.box)
 
 
 _SCENES: OrderedDict = OrderedDict()
@@ -101,12 +114,15 @@ def prepared_scene(scene, *, builder: str = "sah", skip_unsupported: bool = Fals
         _SCENES.move_to_end(key)
         return _SCENES[key]
     soup = scene_triangles(scene, skip_unsupported=skip_unsupported, drop_nonfinite=drop_nonfinite)
-    data = PreparedScene(scene=scene, soup=soup, box=finite_box(soup.vertices))
-    label = f"building BVH ({builder}, {soup.n_triangles:,} triangles)"
+    corners = soup.vertices
+    if soup.analytic is not None:
+        corners = np.concatenate([corners, soup.analytic.boxes().reshape(-1, 3).astype(np.float32)])
+    data = PreparedScene(scene=scene, soup=soup, box=finite_box(corners))
+    label = f"building BVH ({builder}, {soup.n_primitives:,} primitives)"
     cb = (lambda done, total: progress(label, done, total)) if progress else None
     t0 = perf_counter()
     data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb,
-                        drop_nonfinite=drop_nonfinite)
+                        drop_nonfinite=drop_nonfinite, analytic=soup.analytic)
     data.build_seconds = data.bvh.build_seconds if data.bvh.cached else perf_counter() - t0
     _SCENES[key] = data
     while len(_SCENES) > MAX_CACHED_SCENES:

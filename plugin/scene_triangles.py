@@ -1,5 +1,6 @@
-"""Mitsuba scene -> TriangleSoup: world-space triangles and the map from Mitsuba's
-(shape, primitive) to travlab's global triangle id."""
+"""Mitsuba scene -> TriangleSoup: world-space triangles, the analytic shapes (sphere, disk,
+cylinder) as leaf primitives, and the map from Mitsuba's (shape, primitive) to travlab's
+global primitive id (triangles 0..M-1, then the analytic shapes)."""
 
 from __future__ import annotations
 
@@ -15,19 +16,29 @@ class SceneError(ValueError):
     """A scene travlab cannot use as asked (file, shape or option named in the message)."""
 
 
+#: Mitsuba shape plugins (class names) traced as analytic leaf primitives.
+ANALYTIC = {"Sphere": "sphere", "Disk": "disk", "Cylinder": "cylinder"}
+
+
 @dataclass
 class TriangleSoup:
     vertices: np.ndarray              # (V, 3) float32, world space
     faces: np.ndarray                 # (M, 3) uint32 into vertices
-    shapes: list                      # per mesh shape: (name, first triangle id, triangle count)
-    id_table: object                  # mi.UInt32: shape registry id -> first global triangle id
-    skipped: list = field(default_factory=list)   # names of non-mesh shapes left out
+    shapes: list                      # per shape: (name, first primitive id, primitive count)
+    id_table: object                  # mi.UInt32: shape registry id -> its first global primitive id
+    skipped: list = field(default_factory=list)   # names of unsupported shapes left out
     nonfinite: list = field(default_factory=list) # shapes with NaN/inf triangles (dropped from the tree)
     scene: object = None              # the mi.Scene Mitsuba's intersector should trace
+    analytic: object = None           # drjit_kernels AnalyticPrims (ids from n_triangles on), or None
 
     @property
     def n_triangles(self) -> int:
         return int(self.faces.shape[0])
+
+    @property
+    def n_primitives(self) -> int:
+        """Triangles plus analytic shapes."""
+        return self.n_triangles + (len(self.analytic) if self.analytic is not None else 0)
 
     def global_ids(self, shape_ptr, prim_index):
         """Global triangle ids of Mitsuba hits (``pi.shape``, ``pi.prim_index``)."""
@@ -58,29 +69,49 @@ def load_scene(path, **params) -> mi.Scene:
         raise SceneError(f"could not load scene {path}: {e}") from None
 
 
-def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool = False) -> TriangleSoup:
-    """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup.
+def _analytic_to_world(shape) -> np.ndarray:
+    """(3, 4) world = L object + T of a Mitsuba sphere, disk or cylinder (its full transform:
+    Mitsuba folds a sphere's center/radius and a cylinder's p0/p1/radius into it). A sphere
+    stays round in Mitsuba whatever its transform, with radius |M e_x|: so here."""
+    m = np.array(mi.traverse(shape)["to_world"].matrix, np.float64).reshape(4, 4)[:3]
+    if shape.class_name() == "Sphere":
+        radius = np.linalg.norm(m[:, 0])
+        u, _, vt = np.linalg.svd(m[:, :3])
+        m[:, :3] = (u @ vt) * radius            # the nearest rotation, times the radius
+    return m
 
-    Analytic shapes (sphere, disk, cylinder, ...) and instances cannot be traced by the
-    travlab kernels: they raise SceneError naming them, unless ``skip_unsupported``, in
-    which case they are left out here AND from the scene Mitsuba traces for comparison.
-    Triangles with NaN or infinite vertex coordinates raise SceneError naming the shapes and
-    how many, unless ``drop_nonfinite``: they stay in the soup and the BVH build leaves them
-    out (drjit_kernels.build(drop_nonfinite=True)); Mitsuba keeps them, and neither
-    intersector can hit them.
+
+def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool = False) -> TriangleSoup:
+    """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup, and its
+    spheres, disks and cylinders as analytic primitives (``TriangleSoup.analytic``).
+
+    Other shapes (instances, curves, SDF grids, ellipsoids) raise SceneError naming them,
+    unless ``skip_unsupported``, in which case they are left out here AND from the scene
+    Mitsuba traces for comparison. Triangles with NaN or infinite vertex coordinates raise
+    SceneError naming the shapes and how many, unless ``drop_nonfinite``: they stay in the
+    soup and the BVH build leaves them out (drjit_kernels.build(drop_nonfinite=True));
+    Mitsuba keeps them, and neither intersector can hit them.
     """
+    from drjit_kernels.build.analytic import KINDS, AnalyticPrims
+
     if not isinstance(scene, mi.Scene):
         scene = load_scene(scene)
-    meshes, others = [], []
+    meshes, analytic, others = [], [], []
     for shape in scene.shapes():
-        (meshes if shape.is_mesh() else others).append(shape)
+        if shape.is_mesh():
+            meshes.append(shape)
+        elif shape.class_name() in ANALYTIC:
+            analytic.append(shape)
+        else:
+            others.append(shape)
     if others and not skip_unsupported:
         names = ", ".join(_shape_name(s) for s in others[:5]) + (" ..." if len(others) > 5 else "")
-        raise SceneError(f"the scene has {len(others)} shape(s) that are not triangle meshes "
-                         f"({names}); travlab traces triangle meshes only. Pass "
+        raise SceneError(f"the scene has {len(others)} shape(s) travlab cannot trace ({names}); travlab "
+                         "traces triangle meshes, spheres, disks and cylinders (README, Scene input). Pass "
                          "skip_unsupported=True (--skip-unsupported) to leave them out of both "
                          "intersectors.")
     meshes.sort(key=lambda s: s.id())
+    analytic.sort(key=lambda s: s.id())
     verts, faces, shapes = [], [], []
     max_id = 0
     ids = []
@@ -105,11 +136,24 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
                          f"shape(s): {', '.join(nonfinite[:5])}{' ...' if len(nonfinite) > 5 else ''}. "
                          "Pass drop_nonfinite=True (--drop-nonfinite) to leave them out of "
                          "travlab's tree (they cannot be hit).")
+    prims = None
+    if analytic:
+        for k, a in enumerate(analytic):
+            sid = int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(a))[0])
+            ids.append((sid, t_base + k))
+            max_id = max(max_id, sid)
+            shapes.append((a.id(), t_base + k, 1))
+        prims = AnalyticPrims([KINDS[ANALYTIC[a.class_name()]] for a in analytic],
+                              np.stack([_analytic_to_world(a) for a in analytic]))
+        bad = [_shape_name(a) for a, box in zip(analytic, prims.boxes()) if not np.isfinite(box).all()]
+        if bad:
+            raise SceneError(f"analytic shape(s) with a non-finite transform: {', '.join(bad[:5])}")
     table = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
     for sid, base in ids:
         table[sid] = base
     if others:
-        trace_scene = mi.load_dict({"type": "scene", **{f"mesh_{i}": m for i, m in enumerate(meshes)}})
+        kept = {f"shape_{i}": m for i, m in enumerate(meshes + analytic)}
+        trace_scene = mi.load_dict({"type": "scene", **kept})
         # Registry ids belong to the shape objects, so the table stays valid.
     else:
         trace_scene = scene
@@ -117,4 +161,4 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
         vertices=np.concatenate(verts) if verts else np.zeros((0, 3), np.float32),
         faces=np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32),
         shapes=shapes, id_table=mi.UInt32(table), skipped=[_shape_name(s) for s in others],
-        nonfinite=nonfinite, scene=trace_scene)
+        nonfinite=nonfinite, scene=trace_scene, analytic=prims)

@@ -15,6 +15,7 @@ from . import cache as build_cache
 from .binned import build_sah
 from .sbvh import build_sbvh
 from .sweep import build_sweep
+from .analytic import AnalyticPrims
 from .bvh import BVH
 from .frame import frame_origin, to_frame
 from ..memory import check_build_memory
@@ -50,7 +51,7 @@ def resolve_options(builder: str, options: dict) -> dict:
     """All of ``builder``'s options, defaults filled in and types normalised, so equal builds share a cache key."""
     params = inspect.signature(BUILDERS[builder]).parameters
     defaults = {name: p.default for name, p in params.items()
-                if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "progress"}
+                if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("progress", "analytic")}
     unknown = sorted(set(options) - set(defaults))
     if unknown:
         raise TypeError(f"unknown option(s) {', '.join(unknown)} for builder {builder!r}; "
@@ -81,11 +82,13 @@ def check_finite(vertices: np.ndarray, faces: np.ndarray, drop_nonfinite: bool) 
 
 
 def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress=None,
-          drop_nonfinite: bool = False, **options) -> BVH:
+          drop_nonfinite: bool = False, analytic=None, **options) -> BVH:
     """Build (or load from the disk cache) a BVH over triangles ``faces`` of ``vertices``.
 
     The tree lives in the frame of build/frame.py (``bvh.origin``; boxes relative to it);
-    ``bvh.vertices`` keep the input, which pack() shifts the same way.
+    ``bvh.vertices`` keep the input, which pack() shifts the same way. ``analytic``
+    (build/analytic.py's AnalyticPrims) adds spheres, disks and cylinders as primitives
+    n_triangles.. of the tree.
 
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
@@ -102,17 +105,22 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
     vertices, faces = validate_mesh(vertices, faces)
     check_finite(vertices, faces, drop_nonfinite)
     options = resolve_options(builder, options)
-    key = build_cache.cache_key(vertices, faces, builder, options) if cache else None
+    if analytic is not None and not isinstance(analytic, AnalyticPrims):
+        raise TypeError(f"analytic must be drjit_kernels.build.analytic.AnalyticPrims, got {type(analytic).__name__}")
+    if analytic is not None and not len(analytic):
+        analytic = None
+    key = build_cache.cache_key(vertices, faces, builder, options, analytic) if cache else None
     if key is not None:
         bvh = build_cache.load(key)
         if bvh is not None:
             bvh.load_seconds = perf_counter() - t0
             if progress is not None:
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
-            return _with_mesh(bvh, vertices, faces)
-    check_build_memory(faces.shape[0], builder)
-    origin = frame_origin(vertices)
-    bvh = BUILDERS[builder](to_frame(vertices, origin), faces, progress=progress, **options)
+            return _with_mesh(bvh, vertices, faces, analytic)
+    check_build_memory(faces.shape[0] + (len(analytic) if analytic is not None else 0), builder)
+    origin = frame_origin(vertices, analytic)
+    bvh = BUILDERS[builder](to_frame(vertices, origin), faces, progress=progress,
+                            analytic=analytic.shifted(origin) if analytic is not None else None, **options)
     bvh.origin = tuple(float(x) for x in origin)
     if key is not None:
         try:
@@ -120,11 +128,12 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
         except OSError as exc:
             warnings.warn(f"could not write the BVH cache ({exc}); continuing without it", RuntimeWarning,
                           stacklevel=2)
-    return _with_mesh(bvh, vertices, faces)
+    return _with_mesh(bvh, vertices, faces, analytic)
 
 
-def _with_mesh(bvh: BVH, vertices, faces) -> BVH:
-    """The tree with the triangles it was built over, for pack()."""
+def _with_mesh(bvh: BVH, vertices, faces, analytic=None) -> BVH:
+    """The tree with the primitives it was built over, for pack()."""
     bvh.vertices = np.asarray(vertices, np.float32)
     bvh.faces = np.asarray(faces, np.uint32)
+    bvh.analytic = analytic
     return bvh

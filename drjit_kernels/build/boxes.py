@@ -116,5 +116,20 @@ def running_min(g: np.ndarray, rows: bool):
     return prefix, suffix
 
 
-__all__ = ["triangle_bounds", "centroids", "segment_bounds", "area_dtype", "sortable", "unsortable",
+__all__ = ["triangle_bounds", "primitive_boxes", "centroids", "segment_bounds", "area_dtype", "sortable", "unsortable",
            "centroid_keys", "neg_areas", "running_min", "half_area"]
+
+
+def primitive_boxes(vertices, faces, analytic, ids) -> np.ndarray:
+    """(N, 6) float32 boxes (lo xyz, hi xyz) of primitives ``ids``: triangle id < M (the faces)
+    from its vertices, analytic primitive M + k from ``analytic`` (build/analytic.py, rounded
+    outwards); all in the coordinates the arguments are in."""
+    ids = np.asarray(ids, np.int64)
+    m = int(np.shape(faces)[0])
+    out = np.empty((len(ids), 6), np.float32)
+    tri = ids < m
+    corners = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)[ids[tri]]]
+    out[tri, :3], out[tri, 3:] = corners.min(axis=1), corners.max(axis=1)
+    if (~tri).any():
+        out[~tri] = analytic.boxes32().T[ids[~tri] - m]
+    return out

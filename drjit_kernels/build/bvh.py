@@ -39,6 +39,12 @@ class BVH:
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): boxes are relative to it
     vertices: np.ndarray | None = field(default=None, repr=False)  # the input, for pack()
     faces: np.ndarray | None = field(default=None, repr=False)
+    analytic: object = field(default=None, repr=False)   # analytic.AnalyticPrims (world), ids from n_triangles
+
+    @property
+    def n_primitives(self) -> int:
+        """Triangles plus analytic primitives."""
+        return int(self.n_triangles) + (len(self.analytic) if self.analytic is not None else 0)
 
     @property
     def n_nodes(self) -> int:

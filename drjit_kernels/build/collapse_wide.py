@@ -27,6 +27,7 @@ from time import perf_counter
 import numpy as np
 
 from .bvh import BVH
+from .boxes import primitive_boxes
 from .frame import to_frame
 from .sah import SahCost, surface_area
 
@@ -104,9 +105,11 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
         wide = _empty(bvh.lo[:1], bvh.hi[:1]) if bvh.n_nodes else _empty(np.zeros((1, 3)), np.zeros((1, 3)))
         wide.sah_cost = float(node_cost)
     else:
+        analytic = getattr(bvh, "analytic", None)
         tree = _split_large_leaves(bvh, max_leaf,
                                    to_frame(bvh.vertices if vertices is None else vertices, bvh.origin),
-                                   bvh.faces if faces is None else faces)
+                                   bvh.faces if faces is None else faces,
+                                   analytic.shifted(bvh.origin) if analytic is not None else None)
         levels = _levels(tree["left"], tree["right"])
         total = 2 * tree["left"].shape[0]
         dp = _costs(tree, levels, width, max_leaf, SahCost(node_cost, prim_cost), progress, total)
@@ -120,7 +123,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
     return wide
 
 
-def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces) -> dict:
+def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces, analytic=None) -> dict:
     """The binary tree as arrays, with each leaf of more than ``max_leaf`` references halved into a subtree.
 
     A big leaf's references are sorted by the centroid of their triangle box
@@ -143,10 +146,10 @@ def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces) -> dict:
     owner = np.repeat(np.arange(big.size), sizes)
     offsets = np.cumsum(sizes) - sizes
     sub = refs[first[big][owner] + np.arange(owner.size) - offsets[owner]]
-    corners = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)[sub]]
+    boxes = primitive_boxes(vertices, faces, analytic, sub)
     llo, lhi = lo[big][owner], hi[big][owner]
-    tlo = np.clip(corners.min(axis=1), llo, lhi)
-    thi = np.clip(corners.max(axis=1), llo, lhi)
+    tlo = np.clip(boxes[:, :3], llo, lhi)
+    thi = np.clip(boxes[:, 3:], llo, lhi)
     axis = np.argmax(hi[big] - lo[big], axis=1)[owner]
     key = (tlo + thi)[np.arange(owner.size), axis]
     order = np.lexsort((key, owner))

@@ -17,9 +17,12 @@ import numpy as np
 
 
 
-def frame_origin(vertices) -> np.ndarray:
-    """(3,) float64 holding float32 values: the frame origin of these vertices (see module)."""
+def frame_origin(vertices, analytic=None) -> np.ndarray:
+    """(3,) float64 holding float32 values: the frame origin of these vertices and analytic
+    primitives (their boxes' corners; see module)."""
     v = np.asarray(vertices, np.float32).reshape(-1, 3)
+    if analytic is not None and len(analytic):
+        v = np.concatenate([v, analytic.boxes32().T.reshape(-1, 2, 3).reshape(-1, 3)])
     v = v[np.isfinite(v).all(axis=1)]
     origin = np.zeros(3)
     if not len(v):

@@ -183,6 +183,7 @@ class SpatialSplits:
     """The spatial split search and execution SbvhSplits calls per level."""
 
     def __init__(self, vertices, faces, root_box, options):
+        self.n_tri = int(np.shape(faces)[0])      # ids from n_tri on are analytic: boxes only
         tri = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)]
         self.order = corner_order(tri)
         self.corner_coords = np.ascontiguousarray(tri.reshape(-1, 3).T)
@@ -202,6 +203,30 @@ class SpatialSplits:
             corner = rows + order[:, k]
             for j in range(3):
                 out[k, j] = self.corner_coords[j][corner]
+        return out
+
+    def _clip(self, ids, axis, planes, counts, ref_box):
+        """clip_to_slabs for references ``ids``: triangles clipped exactly; analytic
+        primitives (ids >= n_tri), which have no corners here, as their box cut by the
+        planes (conservative)."""
+        tri = ids < self.n_tri
+        if tri.all():
+            return clip_to_slabs(self._corners(ids, axis), axis, planes, counts, ref_box)
+        q_n, k = planes.shape
+        out = np.repeat(ref_box[:, :, None], k + 1, axis=2).astype(np.float32)
+        rows = np.arange(q_n)[:, None]
+        slab = np.arange(k + 1)[None, :]
+        below = np.concatenate([np.full((q_n, 1), -np.inf, np.float32), planes], axis=1)
+        above = np.concatenate([planes, np.full((q_n, 1), np.inf, np.float32)], axis=1)
+        inside = slab <= counts[:, None]
+        below = np.where(inside & (slab > 0), below, -np.inf)
+        above = np.where(inside & (slab < counts[:, None]), above, np.inf)
+        with np.errstate(invalid="ignore"):
+            out[axis] = np.fmax(out[axis], below[rows, slab])
+            out[3 + axis] = np.fmin(out[3 + axis], above[rows, slab])
+        if tri.any():
+            out[:, tri] = clip_to_slabs(self._corners(ids[tri], axis), axis, planes[tri], counts[tri],
+                                        ref_box[:, tri])
         return out
 
     # -- search -------------------------------------------------------------------------------
@@ -347,6 +372,8 @@ class SpatialSplits:
         reference's piece of its first (last) bin, so the bins stay below the
         clipped ones.
         """
+        keep = self._ids[refs] < self.n_tri         # analytic primitives have no corners here
+        local, refs, b0, b1 = local[keep], refs[keep], b0[keep], b1[keep]
         tri = self._ids[refs].astype(np.int64)
         order = self.order[a][tri]
         ref_box = box[:, refs]
@@ -379,7 +406,7 @@ class SpatialSplits:
                 plane = flat[(lq * (nb + 1) + bq + 1)[:, None] + np.minimum(t, cq[:, None] - 1)]
                 plane[t >= cq[:, None]] = np.nan
                 r = refs[g]
-                piece = clip_to_slabs(self._corners(self._ids[r], a), a, plane, cq, box[:, r])
+                piece = self._clip(self._ids[r], a, plane, cq, box[:, r])
                 slab = np.arange(k + 1)
                 cells = np.where(slab <= cq[:, None], (bq[:, None] + slab) * m + lq[:, None], nb * m).ravel()
                 with np.errstate(invalid="ignore"):
@@ -433,8 +460,8 @@ class SpatialSplits:
             idx = np.flatnonzero(axis == a)
             for s in range(0, idx.shape[0], _CHUNK_PIECES):
                 q = idx[s:s + _CHUNK_PIECES]
-                pieces = clip_to_slabs(self._corners(tri_ids[q], a), a, pos[q][:, None],
-                                       np.ones(q.shape[0], np.int64), ref_box[:, q])
+                pieces = self._clip(tri_ids[q], a, pos[q][:, None], np.ones(q.shape[0], np.int64),
+                                    ref_box[:, q])
                 lp[:, q], rp[:, q] = pieces[:, :, 0], pieces[:, :, 1]
         return lp, rp
 
@@ -506,7 +533,7 @@ class SbvhSplits(SweepSplits):
 def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH, node_cost: float = 1.0,
                triangle_cost: float = 1.0, alpha: float = 1e-5, spatial_bins: int = 128,
                min_spatial_bins: int = 8, slabs_per_ref: float = 3.0, max_spatial_depth: int = 48,
-               unsplit: bool = True, progress=None) -> BVH:
+               unsplit: bool = True, progress=None, analytic=None) -> BVH:
     """Build an SBVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3).
 
     Leaves and object splits as in ``build_sweep``. Spatial splits are tried
@@ -531,4 +558,4 @@ def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_
     def make_finder(ids, box):
         root = np.concatenate([box[:3].min(axis=1), box[3:].max(axis=1)])
         return SbvhSplits(SpatialSplits(vertices, faces, root, options))
-    return build_top_down("sbvh", vertices, faces, options, make_finder, progress)
+    return build_top_down("sbvh", vertices, faces, options, make_finder, progress, analytic)

@@ -34,7 +34,7 @@ def highest_bit(bits):
 
 
 def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
-                  any_hit: bool):
+                  any_hit: bool, prims=None):
     """Test the triangle of the lowest bit of the triangle group (so that, as in bvh2's
     leaves, of two triangles at exactly the same distance the first in leaf order wins);
     returns the updated (triBits, nodeBits, stackPtr, hitT, hitAddr). An any-hit ray ends
@@ -43,7 +43,7 @@ def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hit
     bit = UInt32(dr.tzcnt(triBits))
     triBits = triBits & (triBits - 1)
     triAddr = 3 * (triBase + bit)
-    hit, tt = intersect_record(cfg, buf, triAddr, None, ray, hitT)
+    hit, tt = intersect_record(cfg, buf, triAddr, None, ray, hitT, prims=prims)
     hitT = dr.select(hit, tt, hitT)
     hitAddr = dr.select(hit, Int32(triAddr), hitAddr)
     if any_hit:
@@ -63,6 +63,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     nodes, tris, verts = accel.sources(cfg)
     buf = record_buffer(cfg, tris, verts)
     visit = accel.node_step or visit_wide_node
+    prims = accel.prims               # None: triangles only, and the triangle-only kernel
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
     nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
@@ -94,13 +95,13 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if if_if:
             if triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit)
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims)
                 if stats:
                     count = count.add(triangle_tests=1)
         else:
             while triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit)
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims)
                 if stats:
                     count = count.add(triangle_tests=1, iterations=1)
 

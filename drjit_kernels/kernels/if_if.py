@@ -25,6 +25,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
     nodes, tris, verts = accel.sources(cfg)
     buf = record_buffer(cfg, tris, verts)
     visit = accel.node_step or visit_node
+    prims = accel.prims               # None: triangles only, and the triangle-only kernel
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
     nodeAddr, stackPtr = start(ray, stack)
@@ -56,7 +57,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
         inLeaf = curLeaf < 0
         terminator = dr.zeros(t.Bool, dr.width(inLeaf))
         if inLeaf:
-            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT)
+            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT, prims=prims)
             if hit:
                 hitT = tt
                 hitAddr = triAddr

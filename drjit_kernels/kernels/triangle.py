@@ -6,7 +6,8 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.fetch import fetch4
-from ..layout.woop import TERMINATOR_BITS
+from ..layout.woop import ANALYTIC_MARK, TERMINATOR_BITS
+from .analytic import intersect_analytic
 from .triangle_moller_trumbore import intersect_moller_trumbore
 from .triangle_watertight import intersect_watertight, watertight_setup
 from .triangle_woop import intersect_woop
@@ -22,22 +23,33 @@ def record_buffer(cfg, tris, verts):
     return tris if cfg.triangle_test == "woop" else verts
 
 
-def intersect_slot(cfg, buf, slot, ray, hitT, active=True):
+def intersect_slot(cfg, buf, slot, ray, hitT, active=True, prims=None):
     """(terminator, hit, t) for the record at float4 ``slot`` of a bvh2 leaf (lanes in
     ``active`` fetch)."""
     UInt32 = backend().UInt32
     r0 = fetch4(buf, slot, active)
     terminator = dr.reinterpret_array(UInt32, r0.x) == TERMINATOR_BITS
-    hit, t = intersect_record(cfg, buf, slot, r0, ray, hitT, active & ~terminator)
+    hit, t = intersect_record(cfg, buf, slot, r0, ray, hitT, active & ~terminator, prims)
     return terminator, hit & ~terminator, t
 
 
-def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True):
-    """(hit, t) of the triangle record at float4 ``slot`` of ``buf`` (Woop rows for
-    ``woop``, else raw vertices), whose first float4 ``r0`` is already fetched (or None)."""
-    Array3f = backend().Array3f
+def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True, prims=None):
+    """(hit, t) of the primitive record at float4 ``slot`` of ``buf`` (Woop rows for
+    ``woop``, else raw vertices), whose first float4 ``r0`` is already fetched (or None).
+    With ``prims`` (the scene has analytic primitives) a marker record (woop.ANALYTIC_MARK)
+    is tested as its analytic primitive; without, the code is the triangle test alone."""
     if r0 is None:
         r0 = fetch4(buf, slot, active)
+    hit, t = _triangle(cfg, buf, slot, r0, ray, hitT, active)
+    if prims is None:
+        return hit, t
+    analytic = r0.x == ANALYTIC_MARK
+    hit_a, t_a = intersect_analytic(prims, backend().UInt32(r0.z), ray, hitT, active & analytic)
+    return dr.select(analytic, hit_a, hit), dr.select(analytic, t_a, t)
+
+
+def _triangle(cfg, buf, slot, r0, ray, hitT, active):
+    Array3f = backend().Array3f
     r1 = fetch4(buf, slot + 1, active)
     r2 = fetch4(buf, slot + 2, active)
     if cfg.triangle_test == "woop":

@@ -37,6 +37,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
     nodes, tris, verts = accel.sources(cfg)
     buf = record_buffer(cfg, tris, verts)
     visit = accel.node_step or visit_node
+    prims = accel.prims               # None: triangles only, and the triangle-only kernel
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
     nodeAddr, stackPtr = start(ray, stack)
@@ -85,7 +86,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
                 triAddr = ~curLeaf
                 if stats:
                     count = count.add(leaves=1)
-            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT)
+            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT, prims=prims)
             if stats:
                 count = count.add(triangle_tests=dr.select(terminator, 0, 1), iterations=1)
             if hit:

@@ -27,7 +27,7 @@ from ..build.bvh import BVH
 from ..build.frame import to_frame, woop_error_ratio
 from .fetch import FetchSources
 from ..memory import bvh2_bytes, check_pack_memory
-from .woop import TERMINATOR_BITS, triangle_records
+from .woop import TERMINATOR_BITS, analytic_records, primitive_records
 
 
 @dataclass
@@ -50,6 +50,7 @@ class Bvh2(FetchSources):
     node_step: object = None   # the kernels' node visit; None: the layout's own
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
     woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
+    prims: object = None       # Float, 16 per analytic primitive (woop.analytic_records), or None
 
     @property
     def bytes(self) -> dict:
@@ -61,9 +62,10 @@ class Bvh2(FetchSources):
         return sum(self.bytes.values()) / max(self.n_triangles, 1)
 
 
-def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
+def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None):
     """The bvh2 arrays in numpy: nodes (K,16) float32, Woop tris (S,4) float32, raw verts
-    (S,4) float32 and tri_index (S,) uint32."""
+    (S,4) float32 and tri_index (S,) uint32 (``analytic``: the analytic primitives, in the
+    coordinates of ``vertices``)."""
     is_inner = bvh.left >= 0
     leaf = ~is_inner
     # Float4 slots of each leaf: 3 per triangle plus the terminator.
@@ -95,9 +97,7 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray):
     ref = bvh.first[leaves][ref_leaf].astype(np.int64) + ref_rank
     prim = bvh.prim_index[ref].astype(np.int64)
     rec = slot_start[leaves][ref_leaf] + 3 * ref_rank
-    f = np.asarray(faces, np.int64)[prim]
-    v = np.asarray(vertices, np.float32)
-    w, raw = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+    w, raw = primitive_records(vertices, faces, analytic, prim)
     for k in range(3):
         tris[rec + k] = w[:, k]
         verts[rec + k] = raw[:, k]
@@ -140,10 +140,12 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
     check_pack_memory(*bvh2_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the bvh2 layout")
     local = to_frame(vertices, bvh.origin)
-    nodes, tris, verts, tri_index = pack_arrays(bvh, local, faces)
+    analytic = bvh.analytic.shifted(bvh.origin) if bvh.analytic is not None else None
+    nodes, tris, verts, tri_index = pack_arrays(bvh, local, faces, analytic)
     t = backend()
     return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),
                 tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
                 n_triangles=int(bvh.n_triangles), depth=int(bvh.depth), stack_size=stack_size,
                 backend=t.name, bvh=bvh, origin=tuple(bvh.origin),
-                woop_ratio=woop_error_ratio(local, faces))
+                woop_ratio=woop_error_ratio(local, faces),
+                prims=upload(analytic_records(analytic), t.Float) if analytic is not None else None)

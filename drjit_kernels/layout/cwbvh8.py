@@ -38,7 +38,7 @@ from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from ..build.frame import to_frame, woop_error_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
-from .woop import triangle_records
+from .woop import analytic_records, primitive_records
 
 WIDTH = 8
 MAX_LEAF = 3
@@ -69,6 +69,7 @@ class Cwbvh8(FetchSources):
     node_step: object = None   # the kernels' node visit; None: the layout's own
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
     woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
+    prims: object = None       # Float, 16 per analytic primitive (woop.analytic_records), or None
 
     @property
     def bytes(self) -> dict:
@@ -154,7 +155,7 @@ def _unary(count):
     return (1 << count) - 1
 
 
-def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray):
+def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic=None):
     """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (3T,4),
     raw verts (3T,4), tri_index (T,) uint32 and the node order (new index -> wide node)."""
     perm = assign_slots(wide)
@@ -216,12 +217,10 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray):
     tri_index = np.zeros(max(T, 1), np.uint32)
     tri_index[dest] = wide.leaf_prims[ref]
     prim = tri_index[:T].astype(np.int64)
-    f = np.asarray(faces, np.int64)[prim]
-    v = np.asarray(vertices, np.float32)
     tris = np.zeros((max(T, 1), 3, 4), np.float32)
     verts = np.zeros((max(T, 1), 3, 4), np.float32)
     if T:
-        tris[:T], verts[:T] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+        tris[:T], verts[:T] = primitive_records(vertices, faces, analytic, prim)
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
 
 
@@ -242,10 +241,12 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
         raise ValueError(f"the 8-wide BVH has depth {wide.depth}, too deep for a traversal stack "
                          f"of {stack_size} entries (needs stack_size >= {wide.depth + 1})")
     local = to_frame(vertices, bvh.origin)
-    nodes, tris, verts, tri_index, _ = pack_arrays(wide, local, faces)
+    analytic = bvh.analytic.shifted(bvh.origin) if bvh.analytic is not None else None
+    nodes, tris, verts, tri_index, _ = pack_arrays(wide, local, faces, analytic)
     t = backend()
     return Cwbvh8(nodes=upload(nodes.reshape(-1), t.Float), tris=upload(tris.reshape(-1), t.Float),
                   verts=upload(verts.reshape(-1), t.Float), tri_index=upload(tri_index, t.UInt32),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
                   depth=int(wide.depth), stack_size=stack_size, backend=t.name, bvh=bvh, wide=wide,
-                  origin=tuple(bvh.origin), woop_ratio=woop_error_ratio(local, faces))
+                  origin=tuple(bvh.origin), woop_ratio=woop_error_ratio(local, faces),
+                  prims=upload(analytic_records(analytic), t.Float) if analytic is not None else None)

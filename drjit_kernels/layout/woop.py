@@ -53,3 +53,39 @@ def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
 def woopify(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
     """(M, 3, 4) float32 Woop rows of M triangles (triangle_records' first half)."""
     return triangle_records(v0, v1, v2)[0]
+
+
+#: ``x`` of the first float4 of an analytic primitive's record: +inf, which no Woop row and no
+#: vertex record holds (their values are finite, or NaN for a degenerate triangle), and which
+#: comes back from a texture fetch unchanged. The record is (+inf, kind, index, 0), 0, 0.
+ANALYTIC_MARK = np.inf
+
+
+def primitive_records(vertices, faces, analytic, prims):
+    """(woop, verts): the (N, 3, 4) float32 records of primitives ``prims`` (ids: triangles
+    0..M-1 of ``faces``, then analytic primitives M.. of ``analytic``), in both triangle
+    arrays; an analytic primitive's is its marker record (ANALYTIC_MARK, kind, index)."""
+    prims = np.asarray(prims, np.int64)
+    m = int(np.shape(faces)[0])
+    woop = np.zeros((len(prims), 3, 4), np.float32)
+    verts = np.zeros((len(prims), 3, 4), np.float32)
+    tri = prims < m
+    f = np.asarray(faces, np.int64)[prims[tri]]
+    v = np.asarray(vertices, np.float32)
+    woop[tri], verts[tri] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+    if (~tri).any():
+        k = prims[~tri] - m
+        mark = np.stack([np.full(len(k), ANALYTIC_MARK), analytic.kind[k], k, np.zeros(len(k))], axis=1)
+        woop[~tri, 0] = verts[~tri, 0] = mark.astype(np.float32)
+    return woop, verts
+
+
+def analytic_records(analytic) -> np.ndarray:
+    """(4K, 4) float32: per analytic primitive its world-to-object map as three rows
+    (L^-1 row i, T_i) and (kind, 0, 0, 0): object = L^-1 (p - T)."""
+    inv = analytic.inverse_linear()
+    out = np.zeros((len(analytic), 4, 4), np.float32)
+    out[:, :3, :3] = inv
+    out[:, :3, 3] = analytic.translation
+    out[:, 3, 0] = analytic.kind
+    return out.reshape(-1, 4)
