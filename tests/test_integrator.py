@@ -227,13 +227,15 @@ def test_empty_scene_renders_all_miss():
 
 
 def test_unsupported_shapes_need_skip_unsupported():
-    scene = mi.load_dict({**small_scene_dict(), "ball": {"type": "sphere", "center": [0, 2, 0]}})
+    scene = mi.load_dict({**small_scene_dict(), "grp": {"type": "shapegroup", "c": {"type": "cube"}},
+                          "copy": {"type": "instance", "shape": {"type": "ref", "id": "grp"},
+                                   "to_world": mi.ScalarTransform4f().translate([0, 2, 0])}})
     with pytest.raises(RuntimeError) as e:
         render(scene, rays="primary")
-    assert "Sphere" in str(e.value.__cause__) and "skip_unsupported" in str(e.value.__cause__)
+    assert "Instance" in str(e.value.__cause__) and "skip_unsupported" in str(e.value.__cause__)
     ours, integ = render(scene, rays="ao", samples=2, ao_radius=1.0, skip_unsupported=True)
     ref, _ = render(scene, rays="ao", samples=2, ao_radius=1.0, skip_unsupported=True, reference=True)
-    assert integ.last_render["skipped_shapes"] == ["Sphere 'ball'"]
+    assert integ.last_render["skipped_shapes"] == ["Instance 'copy'"]
     assert np.array_equal(ours[..., [0, 1, 2, 4]], ref[..., [0, 1, 2, 4]])
     assert np.allclose(ours[..., 3], ref[..., 3], rtol=1e-5)
 

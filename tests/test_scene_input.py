@@ -48,15 +48,20 @@ def test_in_memory_mesh():
     assert soup.n_triangles == 1
 
 
-def test_analytic_shape_is_an_error_unless_skipped(tmp_path):
-    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}
+UNSUPPORTED = """<shape type="shapegroup" id="grp"><shape type="cube"/></shape>
+        <shape type="instance" id="copy"><ref id="grp"/></shape>"""
+
+
+def test_unsupported_shape_is_an_error_unless_skipped(tmp_path):
+    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}{UNSUPPORTED}
         <shape type="sphere" id="ball"/><shape type="rectangle"/></scene>""")
-    with pytest.raises(SceneError, match="Sphere 'ball'"):
+    with pytest.raises(SceneError, match="Instance 'copy'"):
         scene_triangles(scene)
     soup = scene_triangles(scene, skip_unsupported=True)
-    assert soup.n_triangles == 2 and soup.skipped == ["Sphere 'ball'"]
-    # Mitsuba's comparison scene must not see the sphere either
-    assert all(s.is_mesh() for s in soup.scene.shapes())
+    assert soup.n_triangles == 2 and soup.skipped == ["Instance 'copy'"]
+    assert soup.n_primitives == 3 and soup.analytic is not None      # the sphere stays
+    # Mitsuba's comparison scene must not see the instance either
+    assert sorted(s.class_name() for s in soup.scene.shapes()) == ["Rectangle", "Sphere"]
 
 
 def test_missing_and_malformed_files(tmp_path):
