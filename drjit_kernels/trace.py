@@ -9,6 +9,7 @@ import drjit as dr
 from .backend import backend
 from .config import TraversalConfig, parse_config_spec
 from .kernels.analytic import analytic_uv
+from .kernels.instance import instance_record, to_instance
 from .layout import LAYOUTS
 from .layout.woop import ANALYTIC_MARK
 from .memory import check_trace_memory
@@ -50,6 +51,10 @@ def check_accel(accel, cfg: TraversalConfig):
     t = backend()
     if accel.backend != t.name:
         raise ValueError(f"the BVH was packed for the {accel.backend} backend, but {t.name} is active")
+    if cfg.postpone and getattr(accel, "instances", None) is not None:
+        raise ValueError(f"TraversalConfig.postpone={cfg.postpone} does not apply to a scene with instances: a "
+                         "parked leaf would have to remember whether it belongs to the top level or to an "
+                         "instance; use postpone=0")
     if accel.depth > cfg.stack_size - 1:
         raise ValueError(f"the {accel.layout} BVH has depth {accel.depth}, too deep for stack_size={cfg.stack_size} "
                          f"(needs stack_size >= {accel.depth + 1})")
@@ -108,19 +113,27 @@ def trace(accel, rays: Rays, config: TraversalConfig | str = "baseline",
     check_accel(accel, cfg)
     check_trace_memory(len(rays), stats=stats)
     prepared = prepare_rays(rays, accel.origin)
-    hitT, hitAddr, counters = launch(accel, prepared, cfg, any_hit, stats)
-    hits = finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr)
+    hitT, hitAddr, counters, hitInst = launch(accel, prepared, cfg, any_hit, stats)
+    hits = finish_hits(accel, prepared[0], prepared[1], hitT, hitAddr, hitInst)
     hits.stats = counters
     return hits
 
 
-def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
-    """Hits from a kernel's (hitT, hitAddr): primitive ids, and barycentrics from the raw
-    vertices at the kernel's t (the same for every triangle test), or an analytic
-    primitive's (u, v)."""
+def finish_hits(accel, o, d, hitT, hitAddr, hitInst=None) -> Hits:
+    """Hits from a kernel's (hitT, hitAddr, hitInst): primitive ids, and barycentrics from
+    the raw vertices at the kernel's t (the same for every triangle test), or an analytic
+    primitive's (u, v). A hit inside an instance is finished in its group's frame, and its
+    id is the instance's first id plus the primitive's in the group."""
     t = backend()
     hit = hitAddr >= 0
     slot = t.UInt32(dr.select(hit, hitAddr, 0))
+    base = None
+    if hitInst is not None:
+        inside = hit & (hitInst >= 0)
+        rows, T, _, first = instance_record(accel.instances, t.UInt32(dr.select(inside, hitInst, 0)))
+        oi, di = to_instance(rows, T, o, d)
+        o, d = dr.select(inside, oi, o), dr.select(inside, di, d)
+        base = dr.select(inside, first, 0)
     v0, v1, v2 = (t.Array3f(dr.gather(t.Array4f, accel.verts, slot + k, hit).xyz) for k in range(3))
     # Mitsuba's convention: p = (1 - u - v) v0 + u v1 + v v2. The hit point relative to v0 is
     # formed from (o - v0), not from p, so that its error scales with the ray's distance to
@@ -137,7 +150,10 @@ def finish_hits(accel, o, d, hitT, hitAddr) -> Hits:
         ua, va = analytic_uv(accel.prims, t.UInt32(r0.z), o, d, hitT)
         u, v = dr.select(analytic, ua, u), dr.select(analytic, va, v)
     index = slot // accel.index_stride if accel.index_stride > 1 else slot
-    tri = dr.select(hit, dr.gather(t.UInt32, accel.tri_index, index, hit), 0xFFFFFFFF)
+    tri = dr.gather(t.UInt32, accel.tri_index, index, hit)
+    if base is not None:
+        tri += base
+    tri = dr.select(hit, tri, 0xFFFFFFFF)
     out = Hits(t=dr.select(hit, hitT, dr.inf), tri=tri, u=dr.select(hit, u, 0.0),
                v=dr.select(hit, v, 0.0), hit=hit)
     return out.eval()

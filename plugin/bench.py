@@ -189,6 +189,8 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
     rows = [] if rows is None else rows
     common = {"scene": ref.name, "triangles": data.soup.n_triangles, "builder": opts.builder,
               "analytic_primitives": data.soup.n_primitives - data.soup.n_triangles,
+              "instances": len(data.soup.instances) if data.soup.instances is not None else 0,
+              "instanced_primitives": data.soup.n_instanced,
               "build_seconds": data.build_seconds, "bvh": data.bvh.stats(),
               "woop_error_ratio": data.accel(dk.TraversalConfig()).woop_ratio,
               "resolution": list(setup.resolution),

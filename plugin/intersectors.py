@@ -46,7 +46,7 @@ class TravlabIntersector(Intersector):
         self.scene, self.cfg = scene, cfg
         self.accel = scene.accel(cfg)
         #: a scene without triangles: every ray misses, no kernel runs (and no work is counted).
-        self.empty = scene.soup.n_primitives == 0
+        self.empty = scene.soup.n_primitives + scene.soup.n_instanced == 0
         #: the triangle test that runs (``auto`` resolved for this scene).
         self.triangle_test = resolve_test(cfg, self.accel).triangle_test
 
@@ -58,11 +58,11 @@ class TravlabIntersector(Intersector):
             t = dk.backend()
             n = dr.width(prepared[3])
             counters = {k: dr.zeros(t.UInt32, n) for k in COUNTERS} if stats else None
-            return dr.full(t.Float, dr.inf, n), dr.full(t.Int32, -1, n), counters
+            return dr.full(t.Float, dr.inf, n), dr.full(t.Int32, -1, n), counters, None
         return launch(self.accel, prepared, self.cfg, any_hit, stats)
 
     def hits(self, prepared, raw, any_hit: bool) -> dict:
-        return finish_hits(self.accel, prepared[0], prepared[1], raw[0], raw[1]).numpy()
+        return finish_hits(self.accel, prepared[0], prepared[1], raw[0], raw[1], raw[3]).numpy()
 
     def counters(self, prepared, any_hit: bool) -> dict:
         """Per-ray work counters (Dr.Jit UInt32 arrays) from a launch with them compiled in."""
@@ -81,15 +81,16 @@ class MitsubaIntersector(Intersector):
     def launch(self, rays, any_hit: bool):
         if any_hit:
             return mitsuba_any(self.scene.soup.scene, rays, self.coherent)
-        return mitsuba_closest(self.scene.soup.scene, rays, self.coherent)
+        return mitsuba_closest(self.scene.soup.scene, rays, self.coherent,
+                               instanced=self.scene.soup.instances is not None)
 
     def hits(self, rays, raw, any_hit: bool) -> dict:
         if any_hit:
             return {"hit": np.array(raw)}
-        t, shape, prim_index, valid = raw
+        t, shape, prim_index, valid, instance, shape_index = raw
         soup = self.scene.soup
-        if soup.n_primitives:
-            tri = np.array(dr.select(valid, soup.global_ids(shape, prim_index), NO_HIT))
+        if soup.n_primitives or soup.n_instanced:
+            tri = np.array(dr.select(valid, soup.global_ids(shape, prim_index, instance, shape_index), NO_HIT))
         else:
             tri = np.full(dr.width(valid), NO_HIT, np.uint32)
         hit = np.array(valid)

@@ -13,13 +13,19 @@ def mitsuba_ray(rays: Rays) -> mi.Ray3f:
     return mi.Ray3f(mi.Ray3f(mi.Point3f(rays.o), mi.Vector3f(rays.d)), mi.Float(rays.tmax))
 
 
-def mitsuba_closest(scene: mi.Scene, rays: Rays, coherent: bool = False):
-    """(t, shape pointer, prim index, valid) of ``ray_intersect_preliminary``, in one kernel."""
+def mitsuba_closest(scene: mi.Scene, rays: Rays, coherent: bool = False, instanced: bool = False):
+    """(t, shape pointer, prim index, valid, instance pointer, shape index) of
+    ``ray_intersect_preliminary``, in one kernel; the last two (which instance, and which
+    child of its group) only with ``instanced``, else None."""
     pi = scene.ray_intersect_preliminary(mitsuba_ray(rays), coherent=coherent)
     valid = pi.is_valid()
     sid = dr.reinterpret_array(mi.UInt32, pi.shape)
-    dr.eval(pi.t, sid, pi.prim_index, valid)
-    return pi.t, pi.shape, pi.prim_index, valid
+    if not instanced:
+        dr.eval(pi.t, sid, pi.prim_index, valid)
+        return pi.t, pi.shape, pi.prim_index, valid, None, None
+    iid = dr.reinterpret_array(mi.UInt32, pi.instance)
+    dr.eval(pi.t, sid, pi.prim_index, valid, iid, pi.shape_index)
+    return pi.t, pi.shape, pi.prim_index, valid, pi.instance, pi.shape_index
 
 
 def mitsuba_any(scene: mi.Scene, rays: Rays, coherent: bool = False):

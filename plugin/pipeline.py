@@ -75,12 +75,15 @@ class PreparedScene:
         triangle's (normals, or unit_normals with ``unit``), an analytic primitive's at the
         point (unit)."""
         ids = np.asarray(ids, np.int64)
-        m = self.soup.n_triangles
-        tri = ids < m
+        points = np.asarray(points, np.float64)
+        m, top = self.soup.n_triangles, self.soup.n_primitives
+        tri, ana, inst = ids < m, (ids >= m) & (ids < top), ids >= top
         out = np.empty((len(ids), 3))
         out[tri] = (self.unit_normals if unit else self.normals)[ids[tri]]
-        if (~tri).any():
-            out[~tri] = self.soup.analytic.normals(ids[~tri] - m, np.asarray(points, np.float64)[~tri])
+        if ana.any():
+            out[ana] = self.soup.analytic.normals(ids[ana] - m, points[ana])
+        if inst.any():
+            out[inst] = self.soup.instances.normals(ids[inst], points[inst], top, unit)
         return out
 
     def secondary_rays(self, points, tri, view_dirs, keys, per_hit: int):
@@ -115,14 +118,15 @@ def prepared_scene(scene, *, builder: str = "sah", skip_unsupported: bool = Fals
         return _SCENES[key]
     soup = scene_triangles(scene, skip_unsupported=skip_unsupported, drop_nonfinite=drop_nonfinite)
     corners = soup.vertices
-    if soup.analytic is not None:
-        corners = np.concatenate([corners, soup.analytic.boxes().reshape(-1, 3).astype(np.float32)])
+    for extra in (soup.analytic, soup.instances):
+        if extra is not None and len(extra):
+            corners = np.concatenate([corners, extra.boxes().reshape(-1, 3).astype(np.float32)])
     data = PreparedScene(scene=scene, soup=soup, box=finite_box(corners))
-    label = f"building BVH ({builder}, {soup.n_primitives:,} primitives)"
+    label = f"building BVH ({builder}, {soup.n_primitives + soup.n_instanced:,} primitives)"
     cb = (lambda done, total: progress(label, done, total)) if progress else None
     t0 = perf_counter()
     data.bvh = dk.build(soup.vertices, soup.faces, builder=builder, progress=cb,
-                        drop_nonfinite=drop_nonfinite, analytic=soup.analytic)
+                        drop_nonfinite=drop_nonfinite, analytic=soup.analytic, instances=soup.instances)
     data.build_seconds = data.bvh.build_seconds if data.bvh.cached else perf_counter() - t0
     _SCENES[key] = data
     while len(_SCENES) > MAX_CACHED_SCENES:

@@ -1,10 +1,13 @@
 """Mitsuba scene -> TriangleSoup: world-space triangles, the analytic shapes (sphere, disk,
-cylinder) as leaf primitives, and the map from Mitsuba's (shape, primitive) to travlab's
-global primitive id (triangles 0..M-1, then the analytic shapes)."""
+cylinder) as leaf primitives, the shapegroups and their instances, and the map from
+Mitsuba's (shape, primitive) or (instance, shape index, primitive) to travlab's global
+primitive id (triangles 0..M-1, then the analytic shapes, then each instance's primitives:
+build/instances.py)."""
 
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 
 import drjit as dr
@@ -30,6 +33,8 @@ class TriangleSoup:
     nonfinite: list = field(default_factory=list) # shapes with NaN/inf triangles (dropped from the tree)
     scene: object = None              # the mi.Scene Mitsuba's intersector should trace
     analytic: object = None           # drjit_kernels AnalyticPrims (ids from n_triangles on), or None
+    instances: object = None          # drjit_kernels Instances (ids from n_primitives on), or None
+    instance_tables: tuple = None     # (first id, first child) per instance registry id, child offsets
 
     @property
     def n_triangles(self) -> int:
@@ -37,13 +42,27 @@ class TriangleSoup:
 
     @property
     def n_primitives(self) -> int:
-        """Triangles plus analytic shapes."""
+        """Triangles plus analytic shapes (the top level's: instances' come after)."""
         return self.n_triangles + (len(self.analytic) if self.analytic is not None else 0)
 
-    def global_ids(self, shape_ptr, prim_index):
-        """Global triangle ids of Mitsuba hits (``pi.shape``, ``pi.prim_index``)."""
+    @property
+    def n_instanced(self) -> int:
+        """Primitives inside instances (each instance counts its group's)."""
+        return int(self.instances.sizes().sum()) if self.instances is not None else 0
+
+    def global_ids(self, shape_ptr, prim_index, instance_ptr=None, shape_index=None):
+        """Global primitive ids of Mitsuba hits (``pi.shape``, ``pi.prim_index``; in a scene
+        with instances also ``pi.instance`` and ``pi.shape_index``, the child of its group)."""
         sid = dr.reinterpret_array(mi.UInt32, shape_ptr)
-        return dr.gather(mi.UInt32, self.id_table, sid) + prim_index
+        ids = dr.gather(mi.UInt32, self.id_table, sid, sid < dr.width(self.id_table)) + prim_index
+        if self.instance_tables is None or instance_ptr is None:
+            return ids
+        first, child0, offsets = self.instance_tables
+        iid = dr.reinterpret_array(mi.UInt32, instance_ptr)
+        inside = (iid != 0) & (iid < dr.width(first))
+        child = dr.gather(mi.UInt32, child0, iid, inside) + shape_index
+        inst_ids = dr.gather(mi.UInt32, first, iid, inside) + dr.gather(mi.UInt32, offsets, child, inside)
+        return dr.select(inside, inst_ids + prim_index, ids)
 
 
 def finite_box(vertices: np.ndarray):
@@ -81,11 +100,133 @@ def _analytic_to_world(shape) -> np.ndarray:
     return m
 
 
-def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool = False) -> TriangleSoup:
-    """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup, and its
-    spheres, disks and cylinders as analytic primitives (``TriangleSoup.analytic``).
+def _children(obj) -> list:
+    """(name, object) of the child objects a Mitsuba object's traverse() reports, in its
+    order (the callback class needs the variant, so it is made here)."""
+    class Objects(mi.TraversalCallback):
+        def __init__(self):
+            super().__init__()
+            self.objects = []
 
-    Other shapes (instances, curves, SDF grids, ellipsoids) raise SceneError naming them,
+        def put(self, name, value, flags, *rest):
+            if isinstance(value, mi.Object):
+                self.objects.append((name, value))
+
+    cb = Objects()
+    obj.traverse(cb)
+    return cb.objects
+
+
+def _registry_id(shape) -> int:
+    return int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
+
+
+def _group_name(instance) -> str:
+    """The id of the shapegroup an instance shows (Mitsuba exposes it only in the
+    instance's description)."""
+    m = re.search(r'shapegroup\s*=\s*ShapeGroup\[\s*name\s*=\s*"([^"]*)"', str(instance))
+    if m is None:
+        raise SceneError(f"could not find the shapegroup of {_shape_name(instance)} in Mitsuba's description "
+                         f"of it: {str(instance)[:200]!r}")
+    return m.group(1)
+
+
+def _affine(matrix, what) -> np.ndarray:
+    m = np.array(matrix, np.float64).reshape(4, 4)
+    if not np.allclose(m[3], [0, 0, 0, 1]) or not np.isfinite(m).all():
+        raise SceneError(f"{what}: to_world must be a finite affine transform, got {m.tolist()}")
+    return m[:3]
+
+
+def _group(group, skip_unsupported):
+    """(drjit_kernels Group, child offsets, unsupported children) of a Mitsuba shapegroup:
+    its meshes' triangles then its analytic shapes, each child's first id in the group in
+    Mitsuba's child order (``pi.shape_index``)."""
+    from drjit_kernels.build.analytic import KINDS, AnalyticPrims
+    from drjit_kernels.build.instances import Group
+
+    kids = [o for _, o in _children(group) if isinstance(o, mi.Shape)]
+    meshes = [k for k in kids if k.is_mesh()]
+    analytic = [k for k in kids if not k.is_mesh() and k.class_name() in ANALYTIC]
+    others = [k for k in kids if not k.is_mesh() and k.class_name() not in ANALYTIC]
+    first, verts, faces, nv, nt = {}, [], [], 0, 0
+    for m in meshes:
+        v = np.array(m.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
+        f = np.array(m.faces_buffer(), dtype=np.uint32).reshape(-1, 3)
+        if len(f) and not np.isfinite(v[f.astype(np.int64)]).all():
+            raise SceneError(f"shapegroup '{group.id()}': {_shape_name(m)} has triangles with NaN or infinite "
+                             "vertex coordinates")
+        first[id(m)] = nt
+        verts.append(v)
+        faces.append(f + np.uint32(nv))
+        nv, nt = nv + len(v), nt + len(f)
+    for k, a in enumerate(analytic):
+        first[id(a)] = nt + k
+    prims = None
+    if analytic:
+        prims = AnalyticPrims([KINDS[ANALYTIC[a.class_name()]] for a in analytic],
+                              np.stack([_analytic_to_world(a) for a in analytic]))
+    offsets = [first.get(id(k), 0xFFFFFFFF) for k in kids]
+    g = Group(np.concatenate(verts) if verts else np.zeros((0, 3), np.float32),
+              np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32), prims, group.id())
+    return g, offsets, others
+
+
+def _instances(scene, instances, skip_unsupported):
+    """(Instances or None, tables for global_ids, skipped instances) of ``scene``'s instances."""
+    from drjit_kernels.build.instances import Instances
+
+    if not instances:
+        return None, None, [], []
+    groups = {o.id(): o for _, o in _children(scene) if isinstance(o, mi.Shape) and o.class_name() == "ShapeGroupPlugin"}
+    order, made, skipped, group_offsets = {}, [], [], []
+    rows = []
+    for inst in instances:
+        name = _group_name(inst)
+        if name not in groups:
+            raise SceneError(f"{_shape_name(inst)} shows shapegroup '{name}', which the scene does not list")
+        if name not in order:
+            g, offsets, others = _group(groups[name], skip_unsupported)
+            if others and not skip_unsupported:
+                raise SceneError(f"shapegroup '{name}' has {len(others)} shape(s) travlab cannot trace "
+                                 f"({', '.join(_shape_name(o) for o in others[:5])}); pass skip_unsupported=True "
+                                 "(--skip-unsupported) to leave out the instances of that group")
+            order[name] = (len(made), offsets, bool(others))
+            made.append(g)
+            group_offsets.append(offsets)
+        index, offsets, bad = order[name]
+        if bad:
+            skipped.append(inst)
+            continue
+        rows.append((inst, index, _affine(mi.traverse(inst)["to_world"].matrix, _shape_name(inst))))
+    if not rows:
+        return None, None, skipped, []
+    inst = Instances(made, [r[1] for r in rows], np.stack([r[2] for r in rows]), [r[0].id() for r in rows])
+    inst.mitsuba_groups = {name: groups[name] for name, (_, _, bad) in order.items() if not bad}
+    return inst, rows, skipped, group_offsets
+
+
+def _instance_tables(inst, rows, group_offsets, first_id):
+    """(first id, first child) per instance registry id and the groups' child offsets."""
+    offsets, child0 = [], []
+    for g in group_offsets:
+        child0.append(len(offsets))
+        offsets.extend(g)
+    max_id = max(_registry_id(r[0]) for r in rows)
+    first = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
+    start = np.full(max_id + 1, 0, np.uint32)
+    for (shape, group, _), base in zip(rows, inst.bases(first_id)):
+        first[_registry_id(shape)] = base
+        start[_registry_id(shape)] = child0[group]
+    return mi.UInt32(first), mi.UInt32(start), mi.UInt32(np.asarray(offsets or [0], np.uint32))
+
+
+def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool = False) -> TriangleSoup:
+    """Every mesh shape of ``scene`` (an mi.Scene or an XML path) as one triangle soup, its
+    spheres, disks and cylinders as analytic primitives (``TriangleSoup.analytic``), and its
+    instances of shapegroups as a two-level scene (``TriangleSoup.instances``).
+
+    Other shapes (curves, SDF grids, ellipsoids) raise SceneError naming them,
     unless ``skip_unsupported``, in which case they are left out here AND from the scene
     Mitsuba traces for comparison. Triangles with NaN or infinite vertex coordinates raise
     SceneError naming the shapes and how many, unless ``drop_nonfinite``: they stay in the
@@ -96,18 +237,21 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
 
     if not isinstance(scene, mi.Scene):
         scene = load_scene(scene)
-    meshes, analytic, others = [], [], []
+    meshes, analytic, instances, others = [], [], [], []
     for shape in scene.shapes():
         if shape.is_mesh():
             meshes.append(shape)
         elif shape.class_name() in ANALYTIC:
             analytic.append(shape)
+        elif shape.class_name() == "Instance":
+            instances.append(shape)
         else:
             others.append(shape)
     if others and not skip_unsupported:
         names = ", ".join(_shape_name(s) for s in others[:5]) + (" ..." if len(others) > 5 else "")
         raise SceneError(f"the scene has {len(others)} shape(s) travlab cannot trace ({names}); travlab "
-                         "traces triangle meshes, spheres, disks and cylinders (README, Scene input). Pass "
+                         "traces triangle meshes, spheres, disks, cylinders and instances of shapegroups of "
+                         "them (README, Scene input). Pass "
                          "skip_unsupported=True (--skip-unsupported) to leave them out of both "
                          "intersectors.")
     meshes.sort(key=lambda s: s.id())
@@ -151,8 +295,12 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
     table = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
     for sid, base in ids:
         table[sid] = base
+    inst, rows, skipped_inst, group_offsets = _instances(scene, instances, skip_unsupported)
+    tables = _instance_tables(inst, rows, group_offsets, t_base + len(analytic)) if inst is not None else None
+    others = others + skipped_inst
     if others:
-        kept = {f"shape_{i}": m for i, m in enumerate(meshes + analytic)}
+        kept = {f"shape_{i}": m for i, m in enumerate(meshes + analytic + [r[0] for r in rows or []])}
+        kept.update({f"group_{name}": g for name, g in (inst.mitsuba_groups if inst is not None else {}).items()})
         trace_scene = mi.load_dict({"type": "scene", **kept})
         # Registry ids belong to the shape objects, so the table stays valid.
     else:
@@ -161,4 +309,4 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
         vertices=np.concatenate(verts) if verts else np.zeros((0, 3), np.float32),
         faces=np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32),
         shapes=shapes, id_table=mi.UInt32(table), skipped=[_shape_name(s) for s in others],
-        nonfinite=nonfinite, scene=trace_scene, analytic=prims)
+        nonfinite=nonfinite, scene=trace_scene, analytic=prims, instances=inst, instance_tables=tables)

@@ -223,7 +223,8 @@ class Crossings:
     Error model: a float32 kernel sees positions ERR * EPS32 * S off (``pos``), S the coordinate
     scale of the triangle ``test`` in the frame of ``origin`` (coordinate_scale; the stated
     bounds of drjit_kernels/precision.py); the triangle's normal then tilts by pos / h
-    (h: its smallest altitude), so the cosine between ray and normal is known only down to
+    (h: its smallest altitude; ``pos_factor`` scales pos, e.g. by the condition number of the
+    map that brought the ray into an instance's space), so the cosine between ray and normal is known only down to
     cos_lo = cos - pos / h. A pair with cos_lo <= 0 is GRAZING (the ray runs nearly in the
     plane, or the triangle is a sliver); otherwise t is known to ``dt = pos / (|d| cos_lo)``
     and the barycentrics to ``db = pos / (h cos_lo)``.
@@ -236,7 +237,7 @@ class Crossings:
     """
 
     def __init__(self, o, d, tmin, tmax, vertices, faces, exact=True, near=True, test=None,
-                 origin=(0.0, 0.0, 0.0)):
+                 origin=(0.0, 0.0, 0.0), pos_factor=1.0):
         self.o, self.d, self.tmin, self.tmax, self.valid = canonical_rays64(o, d, tmin, tmax)
         self.f = np.asarray(faces, np.int64).reshape(-1, 3)
         self.hittable, self.excluded, self.degenerate = triangle_classes(vertices, faces, exact)
@@ -262,7 +263,7 @@ class Crossings:
             dn = np.linalg.norm(D, axis=-1)
             cos = np.abs(np.sum(D * nrm[None], -1)) / (dn * area2[None])
             size = np.abs(np.stack([self.v0, self.v1, self.v2])).max(axis=(0, 2), initial=0)
-            self.pos = ERR * EPS32 * coordinate_scale(test, O, v0, v1, v2, origin)
+            self.pos = ERR * EPS32 * pos_factor * coordinate_scale(test, O, v0, v1, v2, origin)
             cos_lo = cos - self.pos / h[None]
             self.grazing = ~(cos_lo > 0) | ~np.isfinite(self.t)
             self.dt = np.where(self.grazing, np.inf, self.pos / (dn * cos_lo))

@@ -226,16 +226,16 @@ def test_empty_scene_renders_all_miss():
             assert np.all(img[..., 5:] == 0)
 
 
-def test_unsupported_shapes_need_skip_unsupported():
-    scene = mi.load_dict({**small_scene_dict(), "grp": {"type": "shapegroup", "c": {"type": "cube"}},
-                          "copy": {"type": "instance", "shape": {"type": "ref", "id": "grp"},
-                                   "to_world": mi.ScalarTransform4f().translate([0, 2, 0])}})
+def test_unsupported_shapes_need_skip_unsupported(tmp_path):
+    (tmp_path / "curve.txt").write_text("0 2 0 0.2\n0 2.5 0 0.2\n1 2.5 0 0.2\n")
+    scene = mi.load_dict({**small_scene_dict(),
+                          "hair": {"type": "linearcurve", "filename": str(tmp_path / "curve.txt")}})
     with pytest.raises(RuntimeError) as e:
         render(scene, rays="primary")
-    assert "Instance" in str(e.value.__cause__) and "skip_unsupported" in str(e.value.__cause__)
+    assert "LinearCurve" in str(e.value.__cause__) and "skip_unsupported" in str(e.value.__cause__)
     ours, integ = render(scene, rays="ao", samples=2, ao_radius=1.0, skip_unsupported=True)
     ref, _ = render(scene, rays="ao", samples=2, ao_radius=1.0, skip_unsupported=True, reference=True)
-    assert integ.last_render["skipped_shapes"] == ["Instance 'copy'"]
+    assert integ.last_render["skipped_shapes"] == ["LinearCurve 'hair'"]
     assert np.array_equal(ours[..., [0, 1, 2, 4]], ref[..., [0, 1, 2, 4]])
     assert np.allclose(ours[..., 3], ref[..., 3], rtol=1e-5)
 

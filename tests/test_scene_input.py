@@ -48,20 +48,70 @@ def test_in_memory_mesh():
     assert soup.n_triangles == 1
 
 
-UNSUPPORTED = """<shape type="shapegroup" id="grp"><shape type="cube"/></shape>
-        <shape type="instance" id="copy"><ref id="grp"/></shape>"""
+def curve_file(tmp_path):
+    """A linear curve of three control points (Mitsuba's curve text format: x y z radius)."""
+    path = tmp_path / "curve.txt"
+    path.write_text("0 0 0 0.1\n0 1 0 0.1\n1 1 0 0.1\n")
+    return path
 
 
 def test_unsupported_shape_is_an_error_unless_skipped(tmp_path):
-    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}{UNSUPPORTED}
+    curve = f'<shape type="linearcurve" id="hair"><string name="filename" value="{curve_file(tmp_path)}"/></shape>'
+    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}{curve}
         <shape type="sphere" id="ball"/><shape type="rectangle"/></scene>""")
-    with pytest.raises(SceneError, match="Instance 'copy'"):
+    with pytest.raises(SceneError, match="LinearCurve 'hair'"):
         scene_triangles(scene)
     soup = scene_triangles(scene, skip_unsupported=True)
-    assert soup.n_triangles == 2 and soup.skipped == ["Instance 'copy'"]
+    assert soup.n_triangles == 2 and soup.skipped == ["LinearCurve 'hair'"]
     assert soup.n_primitives == 3 and soup.analytic is not None      # the sphere stays
-    # Mitsuba's comparison scene must not see the instance either
+    # Mitsuba's comparison scene must not see the curve either
     assert sorted(s.class_name() for s in soup.scene.shapes()) == ["Rectangle", "Sphere"]
+
+
+def test_instances_of_a_group_with_an_unsupported_shape(tmp_path):
+    """A curve inside a shapegroup: an error naming the group and the curve, or with
+    skip_unsupported that group's instances left out of both intersectors (the other
+    group's instance stays)."""
+    curve = f'<shape type="linearcurve" id="hair"><string name="filename" value="{curve_file(tmp_path)}"/></shape>'
+    scene = mi.load_string(f"""<scene version="3.0.0">{SENSOR}
+        <shape type="shapegroup" id="bad"><shape type="cube"/>{curve}</shape>
+        <shape type="shapegroup" id="good"><shape type="cube"/><shape type="sphere"/></shape>
+        <shape type="instance" id="a"><ref id="bad"/></shape>
+        <shape type="instance" id="b"><ref id="good"/><transform name="to_world"><translate x="3"/></transform></shape>
+        <shape type="rectangle"/></scene>""")
+    with pytest.raises(SceneError, match="shapegroup 'bad'.*LinearCurve 'hair'"):
+        scene_triangles(scene)
+    soup = scene_triangles(scene, skip_unsupported=True)
+    assert soup.skipped == ["Instance 'a'"]
+    assert len(soup.instances) == 1 and soup.n_instanced == 12 + 1
+    assert sorted(s.class_name() for s in soup.scene.shapes()) == ["Instance", "Rectangle"]
+
+
+def test_instances_map_mitsuba_ids():
+    """Two groups (meshes and analytic shapes, in Mitsuba's child order), instanced three
+    times: travlab's global ids of Mitsuba's (instance, shape index, primitive) hits are
+    those of the flattened scene (top-level primitives first, then each instance's)."""
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({"type": "scene",
+                          "g1": {"type": "shapegroup", "a": {"type": "sphere", "center": [0, 0, 3]},
+                                 "b": {"type": "cube"}, "c": {"type": "rectangle"}},
+                          "g2": {"type": "shapegroup", "a": {"type": "disk"}},
+                          "i1": {"type": "instance", "shape": {"type": "ref", "id": "g1"}},
+                          "i2": {"type": "instance", "shape": {"type": "ref", "id": "g2"},
+                                 "to_world": T().translate([10, 0, 0])},
+                          "i3": {"type": "instance", "shape": {"type": "ref", "id": "g1"},
+                                 "to_world": T().translate([0, 10, 0]).scale(2)},
+                          "top": {"type": "rectangle", "to_world": T().translate([0, 0, -20])}})
+    soup = scene_triangles(scene)
+    assert soup.n_primitives == 2 and len(soup.instances) == 3 and soup.n_instanced == 15 + 1 + 15
+    # rays down -z onto: i1's sphere, i1's cube top, i3's sphere, i2's disk, the top rectangle
+    ray = mi.Ray3f(mi.Point3f([0, 0.5, 0, 10, 0.5], [0, 0.5, 10, 0, 0], [10, 1.5, 20, 1, -10]), mi.Vector3f(0, 0, -1))
+    pi = scene.ray_intersect_preliminary(ray)
+    ids = np.array(soup.global_ids(pi.shape, pi.prim_index, pi.instance, pi.shape_index)).tolist()
+    # g1's children: the cube's 12 triangles, the rectangle's 2, then the sphere (analytic last)
+    i1, i2, i3 = soup.instances.bases(soup.n_primitives)
+    assert ids[0] == i1 + 14 and ids[2] == i3 + 14 and ids[3] == i2
+    assert i1 <= ids[1] < i1 + 12 and ids[4] in (0, 1)
 
 
 def test_missing_and_malformed_files(tmp_path):

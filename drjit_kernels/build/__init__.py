@@ -16,8 +16,9 @@ from .binned import build_sah
 from .sbvh import build_sbvh
 from .sweep import build_sweep
 from .analytic import AnalyticPrims
+from .instances import Instances
 from .bvh import BVH
-from .frame import frame_origin, to_frame
+from .frame import extra_boxes, frame_origin, to_frame
 from ..memory import check_build_memory
 
 BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
@@ -51,7 +52,7 @@ def resolve_options(builder: str, options: dict) -> dict:
     """All of ``builder``'s options, defaults filled in and types normalised, so equal builds share a cache key."""
     params = inspect.signature(BUILDERS[builder]).parameters
     defaults = {name: p.default for name, p in params.items()
-                if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("progress", "analytic")}
+                if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("progress", "extra_boxes")}
     unknown = sorted(set(options) - set(defaults))
     if unknown:
         raise TypeError(f"unknown option(s) {', '.join(unknown)} for builder {builder!r}; "
@@ -82,13 +83,15 @@ def check_finite(vertices: np.ndarray, faces: np.ndarray, drop_nonfinite: bool) 
 
 
 def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress=None,
-          drop_nonfinite: bool = False, analytic=None, **options) -> BVH:
+          drop_nonfinite: bool = False, analytic=None, instances=None, **options) -> BVH:
     """Build (or load from the disk cache) a BVH over triangles ``faces`` of ``vertices``.
 
     The tree lives in the frame of build/frame.py (``bvh.origin``; boxes relative to it);
     ``bvh.vertices`` keep the input, which pack() shifts the same way. ``analytic``
     (build/analytic.py's AnalyticPrims) adds spheres, disks and cylinders as primitives
-    n_triangles.. of the tree.
+    n_triangles.. of the tree; ``instances`` (build/instances.py) makes it two-level: a tree
+    per group (``bvh.blas``, each in its own frame) and this one over the instances' world
+    boxes beside the other primitives (instance i as primitive n_triangles + K + i).
 
     ``builder`` names an entry of BUILDERS; ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
@@ -109,18 +112,29 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
         raise TypeError(f"analytic must be drjit_kernels.build.analytic.AnalyticPrims, got {type(analytic).__name__}")
     if analytic is not None and not len(analytic):
         analytic = None
-    key = build_cache.cache_key(vertices, faces, builder, options, analytic) if cache else None
+    if instances is not None and not isinstance(instances, Instances):
+        raise TypeError(f"instances must be drjit_kernels.build.instances.Instances, got {type(instances).__name__}")
+    if instances is not None:
+        instances = instances.nonempty()
+    if instances is not None and not len(instances):
+        instances = None
+    blas = None
+    if instances is not None:
+        blas = [build(g.vertices, g.faces, builder, cache=cache, drop_nonfinite=drop_nonfinite,
+                      analytic=g.analytic, **options) for g in instances.groups]
+    key = build_cache.cache_key(vertices, faces, builder, options, analytic, instances) if cache else None
     if key is not None:
         bvh = build_cache.load(key)
         if bvh is not None:
             bvh.load_seconds = perf_counter() - t0
             if progress is not None:
                 progress(bvh.prim_index.shape[0], bvh.prim_index.shape[0])
-            return _with_mesh(bvh, vertices, faces, analytic)
-    check_build_memory(faces.shape[0] + (len(analytic) if analytic is not None else 0), builder)
-    origin = frame_origin(vertices, analytic)
-    bvh = BUILDERS[builder](to_frame(vertices, origin), faces, progress=progress,
-                            analytic=analytic.shifted(origin) if analytic is not None else None, **options)
+            return _with_mesh(bvh, vertices, faces, analytic, instances, blas)
+    world = extra_boxes(analytic, instances)
+    check_build_memory(faces.shape[0] + (world.shape[1] if world is not None else 0), builder)
+    origin = frame_origin(vertices, world)
+    extra = extra_boxes(analytic, instances, origin)
+    bvh = BUILDERS[builder](to_frame(vertices, origin), faces, progress=progress, extra_boxes=extra, **options)
     bvh.origin = tuple(float(x) for x in origin)
     if key is not None:
         try:
@@ -128,12 +142,13 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
         except OSError as exc:
             warnings.warn(f"could not write the BVH cache ({exc}); continuing without it", RuntimeWarning,
                           stacklevel=2)
-    return _with_mesh(bvh, vertices, faces, analytic)
+    return _with_mesh(bvh, vertices, faces, analytic, instances, blas)
 
 
-def _with_mesh(bvh: BVH, vertices, faces, analytic=None) -> BVH:
+def _with_mesh(bvh: BVH, vertices, faces, analytic=None, instances=None, blas=None) -> BVH:
     """The tree with the primitives it was built over, for pack()."""
     bvh.vertices = np.asarray(vertices, np.float32)
     bvh.faces = np.asarray(faces, np.uint32)
     bvh.analytic = analytic
+    bvh.instances, bvh.blas = instances, blas
     return bvh

@@ -72,13 +72,9 @@ class AnalyticPrims:
         return np.concatenate([lo, hi], axis=1)
 
     def boxes32(self) -> np.ndarray:
-        """(6, K) float32 boxes, rounded outwards: they contain the float64 shapes."""
-        b = self.boxes()
-        lo = b[:, :3].astype(np.float32)
-        hi = b[:, 3:].astype(np.float32)
-        lo = np.where(lo > b[:, :3], np.nextafter(lo, np.float32(-np.inf)), lo)
-        hi = np.where(hi < b[:, 3:], np.nextafter(hi, np.float32(np.inf)), hi)
-        return np.concatenate([lo, hi], axis=1).T.astype(np.float32)
+        """(6, N) float32 boxes, rounded outwards: they contain the float64 ones."""
+        from .boxes import outward32
+        return outward32(self.boxes())
 
     def shifted(self, origin) -> "AnalyticPrims":
         """The primitives in the frame of ``origin`` (build/frame.py)."""

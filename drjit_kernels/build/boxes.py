@@ -120,10 +120,21 @@ __all__ = ["triangle_bounds", "primitive_boxes", "centroids", "segment_bounds", 
            "centroid_keys", "neg_areas", "running_min", "half_area"]
 
 
-def primitive_boxes(vertices, faces, analytic, ids) -> np.ndarray:
+def outward32(boxes) -> np.ndarray:
+    """(6, E) float32 of float64 boxes (E, 6) (lo xyz, hi xyz), rounded outwards: each
+    float32 box contains its float64 one."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 6)
+    lo, hi = b[:, :3].astype(np.float32), b[:, 3:].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        lo = np.where(lo > b[:, :3], np.nextafter(lo, np.float32(-np.inf)), lo)
+        hi = np.where(hi < b[:, 3:], np.nextafter(hi, np.float32(np.inf)), hi)
+    return np.concatenate([lo, hi], axis=1).T.astype(np.float32)
+
+
+def primitive_boxes(vertices, faces, extra, ids) -> np.ndarray:
     """(N, 6) float32 boxes (lo xyz, hi xyz) of primitives ``ids``: triangle id < M (the faces)
-    from its vertices, analytic primitive M + k from ``analytic`` (build/analytic.py, rounded
-    outwards); all in the coordinates the arguments are in."""
+    from its vertices, primitive M + k the k-th of ``extra`` (6, E) (frame.extra_boxes: the
+    analytic primitives, the instances); all in the coordinates the arguments are in."""
     ids = np.asarray(ids, np.int64)
     m = int(np.shape(faces)[0])
     out = np.empty((len(ids), 6), np.float32)
@@ -131,5 +142,5 @@ def primitive_boxes(vertices, faces, analytic, ids) -> np.ndarray:
     corners = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)[ids[tri]]]
     out[tri, :3], out[tri, 3:] = corners.min(axis=1), corners.max(axis=1)
     if (~tri).any():
-        out[~tri] = analytic.boxes32().T[ids[~tri] - m]
+        out[~tri] = np.asarray(extra, np.float32).T[ids[~tri] - m]
     return out

@@ -40,6 +40,8 @@ class BVH:
     vertices: np.ndarray | None = field(default=None, repr=False)  # the input, for pack()
     faces: np.ndarray | None = field(default=None, repr=False)
     analytic: object = field(default=None, repr=False)   # analytic.AnalyticPrims (world), ids from n_triangles
+    instances: object = field(default=None, repr=False)  # instances.Instances: this is the top level
+    blas: list = field(default=None, repr=False)         # the groups' bottom-level BVHs
 
     @property
     def n_primitives(self) -> int:

@@ -43,7 +43,7 @@ def _hash_array(h, a: np.ndarray) -> None:
     h.update(a.reshape(-1).view(np.uint8))
 
 
-def cache_key(vertices, faces, builder: str, options: dict, analytic=None) -> str:
+def cache_key(vertices, faces, builder: str, options: dict, analytic=None, instances=None) -> str:
     """blake2b of the mesh bytes and shapes, the analytic primitives, the builder, its sorted
     options and BUILDER_VERSION."""
     h = hashlib.blake2b(digest_size=20)
@@ -51,6 +51,8 @@ def cache_key(vertices, faces, builder: str, options: dict, analytic=None) -> st
     _hash_array(h, np.asarray(faces))
     if analytic is not None:
         h.update(analytic.digest().encode())
+    if instances is not None:
+        h.update(b"instances" + instances.digest().encode())
     h.update(json.dumps([builder, sorted(options.items()), BUILDER_VERSION], default=repr).encode())
     return h.hexdigest()
 

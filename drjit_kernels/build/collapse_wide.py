@@ -28,7 +28,7 @@ import numpy as np
 
 from .bvh import BVH
 from .boxes import primitive_boxes
-from .frame import to_frame
+from .frame import extra_boxes, to_frame
 from .sah import SahCost, surface_area
 
 EMPTY, INNER, LEAF = 0, 1, 2
@@ -105,11 +105,10 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
         wide = _empty(bvh.lo[:1], bvh.hi[:1]) if bvh.n_nodes else _empty(np.zeros((1, 3)), np.zeros((1, 3)))
         wide.sah_cost = float(node_cost)
     else:
-        analytic = getattr(bvh, "analytic", None)
         tree = _split_large_leaves(bvh, max_leaf,
                                    to_frame(bvh.vertices if vertices is None else vertices, bvh.origin),
                                    bvh.faces if faces is None else faces,
-                                   analytic.shifted(bvh.origin) if analytic is not None else None)
+                                   extra_boxes(bvh.analytic, bvh.instances, bvh.origin))
         levels = _levels(tree["left"], tree["right"])
         total = 2 * tree["left"].shape[0]
         dp = _costs(tree, levels, width, max_leaf, SahCost(node_cost, prim_cost), progress, total)
@@ -123,7 +122,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
     return wide
 
 
-def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces, analytic=None) -> dict:
+def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces, extra=None) -> dict:
     """The binary tree as arrays, with each leaf of more than ``max_leaf`` references halved into a subtree.
 
     A big leaf's references are sorted by the centroid of their triangle box
@@ -146,7 +145,7 @@ def _split_large_leaves(bvh: BVH, max_leaf: int, vertices, faces, analytic=None)
     owner = np.repeat(np.arange(big.size), sizes)
     offsets = np.cumsum(sizes) - sizes
     sub = refs[first[big][owner] + np.arange(owner.size) - offsets[owner]]
-    boxes = primitive_boxes(vertices, faces, analytic, sub)
+    boxes = primitive_boxes(vertices, faces, extra, sub)
     llo, lhi = lo[big][owner], hi[big][owner]
     tlo = np.clip(boxes[:, :3], llo, lhi)
     thi = np.clip(boxes[:, 3:], llo, lhi)

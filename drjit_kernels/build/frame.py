@@ -17,12 +17,13 @@ import numpy as np
 
 
 
-def frame_origin(vertices, analytic=None) -> np.ndarray:
-    """(3,) float64 holding float32 values: the frame origin of these vertices and analytic
-    primitives (their boxes' corners; see module)."""
+def frame_origin(vertices, extra_boxes=None) -> np.ndarray:
+    """(3,) float64 holding float32 values: the frame origin of these vertices and of the
+    corners of ``extra_boxes`` (6, E) (analytic primitives, instances; see module)."""
     v = np.asarray(vertices, np.float32).reshape(-1, 3)
-    if analytic is not None and len(analytic):
-        v = np.concatenate([v, analytic.boxes32().T.reshape(-1, 2, 3).reshape(-1, 3)])
+    if extra_boxes is not None and np.shape(extra_boxes)[1]:
+        b = np.asarray(extra_boxes, np.float32)
+        v = np.concatenate([v, b[:3].T, b[3:].T])
     v = v[np.isfinite(v).all(axis=1)]
     origin = np.zeros(3)
     if not len(v):
@@ -35,6 +36,17 @@ def frame_origin(vertices, analytic=None) -> np.ndarray:
         elif c < 0 and hi[a] <= 0.5 * c and lo[a] >= 2.0 * c:
             origin[a] = c
     return origin
+
+
+def extra_boxes(analytic, instances, origin=(0.0, 0.0, 0.0)):
+    """(6, E) float32 boxes, in the frame of ``origin`` and rounded outwards, of the
+    primitives that follow the triangles: the analytic ones, then the instances; None if
+    there are none."""
+    from .boxes import outward32
+    boxes = [x.boxes() for x in (analytic, instances) if x is not None]
+    if not boxes:
+        return None
+    return outward32(np.concatenate(boxes) - np.tile(np.asarray(origin, np.float64), 2))
 
 
 def to_frame(vertices, origin) -> np.ndarray:

@@ -183,7 +183,7 @@ class SpatialSplits:
     """The spatial split search and execution SbvhSplits calls per level."""
 
     def __init__(self, vertices, faces, root_box, options):
-        self.n_tri = int(np.shape(faces)[0])      # ids from n_tri on are analytic: boxes only
+        self.n_tri = int(np.shape(faces)[0])      # ids from n_tri on: analytic primitives and instances, boxes only
         tri = np.asarray(vertices, np.float32)[np.asarray(faces, np.int64)]
         self.order = corner_order(tri)
         self.corner_coords = np.ascontiguousarray(tri.reshape(-1, 3).T)
@@ -533,7 +533,7 @@ class SbvhSplits(SweepSplits):
 def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH, node_cost: float = 1.0,
                triangle_cost: float = 1.0, alpha: float = 1e-5, spatial_bins: int = 128,
                min_spatial_bins: int = 8, slabs_per_ref: float = 3.0, max_spatial_depth: int = 48,
-               unsplit: bool = True, progress=None, analytic=None) -> BVH:
+               unsplit: bool = True, progress=None, extra_boxes=None) -> BVH:
     """Build an SBVH over triangles ``faces`` (M, 3) of ``vertices`` (V, 3).
 
     Leaves and object splits as in ``build_sweep``. Spatial splits are tried
@@ -558,4 +558,4 @@ def build_sbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_
     def make_finder(ids, box):
         root = np.concatenate([box[:3].min(axis=1), box[3:].max(axis=1)])
         return SbvhSplits(SpatialSplits(vertices, faces, root, options))
-    return build_top_down("sbvh", vertices, faces, options, make_finder, progress, analytic)
+    return build_top_down("sbvh", vertices, faces, options, make_finder, progress, extra_boxes)

@@ -261,10 +261,11 @@ def _empty_bvh(n_triangles: int) -> BVH:
 
 
 def build_top_down(name: str, vertices, faces, options: dict, make_finder, progress=None,
-                   analytic=None) -> BVH:
+                   extra_boxes=None) -> BVH:
     """A builder: checks, the empty case, the level loop with ``make_finder(ids, box)``'s
     SplitFinder, and the tree's bookkeeping (builder, options, depth, SAH cost, time).
-    ``analytic`` primitives (build/analytic.py) join the triangles with ids M.. (M faces).
+    ``extra_boxes`` (6, E) float32, the boxes of further primitives (analytic ones, instance
+    references), join the triangles with ids M.. (M faces); a non-finite one is left out.
 
     Triangles with non-finite vertices are left out (``BVH.excluded``). ``progress(done,
     total)`` is called once per level with the references placed in leaves so far and
@@ -275,8 +276,9 @@ def build_top_down(name: str, vertices, faces, options: dict, make_finder, progr
         raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
     n_triangles = int(np.shape(faces)[0])
     ids, box = triangle_bounds(vertices, faces)
-    if analytic is not None and len(analytic):
-        b = analytic.boxes32()
+    n_extra = 0 if extra_boxes is None else int(np.shape(extra_boxes)[1])
+    if n_extra:
+        b = np.asarray(extra_boxes, np.float32)
         keep = np.isfinite(b).all(axis=0)
         ids = np.concatenate([ids, (n_triangles + np.flatnonzero(keep)).astype(np.uint32)])
         box = np.concatenate([box, b[:, keep]], axis=1)
@@ -292,7 +294,7 @@ def build_top_down(name: str, vertices, faces, options: dict, make_finder, progr
         bvh, depth = build_levels(ids, box, n_triangles, options, make_finder(ids, box), progress)
     bvh.builder = name
     bvh.options = options
-    bvh.excluded = n_triangles + (len(analytic) if analytic is not None else 0) - ids.shape[0]
+    bvh.excluded = n_triangles + n_extra - ids.shape[0]
     bvh.depth = depth
     bvh.sah_cost = SahCost(options["node_cost"], options["triangle_cost"]).tree(bvh)
     bvh.build_seconds = perf_counter() - t0

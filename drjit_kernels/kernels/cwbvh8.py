@@ -21,9 +21,13 @@ import drjit as dr
 
 from ..backend import backend
 from .lane_state import begin, refill, results
-from .node_cwbvh8 import new_stack, pop, push, start, visit_wide_node
+from ..layout.cwbvh8 import ROOT_GROUP
+from ..layout.fetch import fetch4
+from .instance import enter_instance
+from .lane_state import LevelState
+from .node_cwbvh8 import new_stack, pop, push, ray_octant_inverse, start, visit_wide_node
 from .syntax import syntax
-from .triangle import intersect_record, record_buffer
+from .triangle import instance_reference, intersect_record, record_buffer
 
 #: node groups with no inner child left have bits <= this.
 NO_INNER = 0x00FFFFFF
@@ -34,46 +38,57 @@ def highest_bit(bits):
 
 
 def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
-                  any_hit: bool, prims=None):
-    """Test the triangle of the lowest bit of the triangle group (so that, as in bvh2's
+                  any_hit: bool, prims=None, instanced: bool = False):
+    """Test the primitive of the lowest bit of the triangle group (so that, as in bvh2's
     leaves, of two triangles at exactly the same distance the first in leaf order wins);
-    returns the updated (triBits, nodeBits, stackPtr, hitT, hitAddr). An any-hit ray ends
-    at its first hit."""
+    returns the updated (triBits, nodeBits, stackPtr, hitT, hitAddr), whether it hit, and
+    with ``instanced`` whether the record was an instance reference and which (else False,
+    None). An any-hit ray ends at its first hit."""
     UInt32, Int32 = backend().UInt32, backend().Int32
     bit = UInt32(dr.tzcnt(triBits))
     triBits = triBits & (triBits - 1)
     triAddr = 3 * (triBase + bit)
-    hit, tt = intersect_record(cfg, buf, triAddr, None, ray, hitT, prims=prims)
+    r0 = fetch4(buf, triAddr)
+    hit, tt = intersect_record(cfg, buf, triAddr, r0, ray, hitT, prims=prims, instanced=instanced)
+    reference, index = instance_reference(r0) if instanced else (False, None)
     hitT = dr.select(hit, tt, hitT)
     hitAddr = dr.select(hit, Int32(triAddr), hitAddr)
     if any_hit:
         triBits = dr.select(hit, 0, triBits)
         nodeBits = dr.select(hit, 0, nodeBits)
         stackPtr = dr.select(hit, 0, stackPtr)
-    return triBits, nodeBits, stackPtr, hitT, hitAddr
+    return triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, index
 
 
 @syntax
 def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
-    """(hitT, hitAddr, counters), as trace_while_while: hitAddr is the float4 slot
-    (3 x triangle index) of the hit triangle's record, -1 on a miss."""
+    """(hitT, hitAddr, counters, hitInst), as trace_while_while: hitAddr is the float4 slot
+    (3 x primitive index) of the hit primitive's record, -1 on a miss.
+
+    An instance reference in a triangle group pushes the rest of the node group, the rest of
+    the triangle group (an entry whose bits hold no inner child) and INSTANCE_EXIT_BASE, and
+    goes on at the group tree's root with the ray in the group's frame."""
     t = backend()
-    UInt32 = t.UInt32
+    UInt32, Int32 = t.UInt32, t.Int32
     if_if = cfg.loop == "if_if"
     nodes, tris, verts = accel.sources(cfg)
     buf = record_buffer(cfg, tris, verts)
     visit = accel.node_step or visit_wide_node
     prims = accel.prims               # None: triangles only, and the triangle-only kernel
+    instances = accel.instances       # None: one level, and the one-level kernel
+    instanced = instances is not None
     stack = new_stack(cfg)
-    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
+    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
     nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
+    lvl = LevelState.top(ray) if instanced else None
 
     while alive:
         if cfg.persistent:
             if ~busy:
                 work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
-                                                                cfg, stats)
+                                                                cfg, stats, lvl.hitInst if instanced else None)
                 nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
+                lvl = LevelState.top(ray) if instanced else lvl
 
         # Next node: the highest inner-child bit of the node group.
         step = nodeBits > NO_INNER
@@ -91,29 +106,78 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
             if stats:
                 count = count.add(inner_nodes=1, leaves=leafHits)
 
-        # Triangles of the group: all of them (while-while) or one (if-if).
+        # Triangles of the group: all of them (while-while) or one (if-if). An instance
+        # reference ends the group's turn; the lane enters the instance below.
+        lanes = dr.width(triBits)
+        entering, index, restBits, popped = (dr.zeros(t.Bool, lanes), dr.zeros(UInt32, lanes),
+                                             dr.zeros(UInt32, lanes), dr.zeros(t.Bool, lanes)) \
+            if instanced else (False, None, None, False)
         if if_if:
             if triBits != 0:
-                triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims)
+                triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
+                    instanced)
+                if instanced:
+                    lvl = lvl.replace(hitInst=dr.select(hit, lvl.inst, lvl.hitInst))
+                    entering, index, restBits = reference, slotIndex, triBits
+                    triBits = dr.select(reference, 0, triBits)
                 if stats:
                     count = count.add(triangle_tests=1)
         else:
             while triBits != 0:
-                triBits, nodeBits, stackPtr, hitT, hitAddr = next_triangle(
-                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims)
+                triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
+                    instanced)
+                if instanced:
+                    lvl = lvl.replace(hitInst=dr.select(hit, lvl.inst, lvl.hitInst))
+                    entering = entering | reference
+                    index = dr.select(reference, slotIndex, index)
+                    restBits = dr.select(reference, triBits, restBits)
+                    triBits = dr.select(reference, 0, triBits)
                 if stats:
                     count = count.add(triangle_tests=1, iterations=1)
+        if instanced:
+            if entering:
+                stackPtr, nodeBase, nodeBits, triBits, ray, octinv, lvl = enter(
+                    instances, index, stack, stackPtr, nodeBase, nodeBits, triBase, restBits, lvl, cfg)
 
         if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
                 nodeBase, nodeBits, stackPtr = pop(stack, stackPtr)
+                if instanced:
+                    popped = t.Bool(True)
             else:
                 busy = t.Bool(False)
+        if instanced:
+            if popped & (nodeBits == 0) & (nodeBase == INSTANCE_EXIT_BASE):      # back to the top level
+                ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
+                octinv = ray_octant_inverse(ray.idir)
+            if popped & (nodeBits != 0) & (nodeBits <= NO_INNER):               # the rest of a triangle group
+                triBase, triBits, nodeBits = nodeBase, nodeBits, UInt32(0)
         if stats:
             count = count.add(iterations=dr.select(step, 1, 0))
 
         if not cfg.persistent:
             alive = busy
 
-    return results(cfg, stats, work, hitT, hitAddr, count)
+    return results(cfg, stats, work, hitT, hitAddr, count, lvl.hitInst if instanced else None)
+
+
+#: the base of the stack entry that ends an instance (its bits are 0).
+INSTANCE_EXIT_BASE = 0xFFFFFFFF
+
+
+@syntax
+def enter(instances, index, stack, stackPtr, nodeBase, nodeBits, triBase, triBits, lvl, cfg):
+    """Enter instance ``index``: push the rest of the node group, the rest of the triangle
+    group and the exit entry; returns (stackPtr, nodeBase, nodeBits, triBits, ray, octinv,
+    lvl) at the group tree's root."""
+    UInt32 = backend().UInt32
+    if nodeBits > NO_INNER:
+        stackPtr = push(stack, stackPtr, nodeBase, nodeBits)
+    if triBits != 0:
+        stackPtr = push(stack, stackPtr, triBase, triBits)
+    stackPtr = push(stack, stackPtr, UInt32(INSTANCE_EXIT_BASE), UInt32(0))
+    root, ray = enter_instance(instances, index, lvl.world, cfg)
+    return (stackPtr, UInt32(root), UInt32(ROOT_GROUP), UInt32(0), ray, ray_octant_inverse(ray.idir),
+            lvl.replace(inst=backend().Int32(index)))

@@ -67,10 +67,22 @@ class Work(Struct):
     from, and the buffers they write finished rays to (size-1 placeholders otherwise:
     loop state may not be empty)."""
     DRJIT_STRUCT = {"rayIdx": object, "counter": object, "outT": object, "outAddr": object,
-                    "outStats": object}
+                    "outStats": object, "outInst": object}
 
 
-def begin(rays, cfg, stats: bool):
+class LevelState(Struct):
+    """A lane's level in a two-level scene: the world (top-level frame) ray, the instance it
+    is in (-1: the top level), and the instance of its closest hit so far."""
+    DRJIT_STRUCT = {"world": object, "inst": object, "hitInst": object}
+
+    @classmethod
+    def top(cls, ray) -> "LevelState":
+        lanes = dr.width(ray.valid)
+        return cls(world=ray, inst=dr.full(backend().Int32, -1, lanes),
+                   hitInst=dr.full(backend().Int32, -1, lanes))
+
+
+def begin(rays, cfg, stats: bool, instanced: bool = False):
     """(work, alive, ray, hitT, hitAddr, count) of a kernel's lanes before its loop.
 
     Without persistent lanes, lane i holds ray i. With them, as many lanes as the device
@@ -81,7 +93,7 @@ def begin(rays, cfg, stats: bool):
     lanes = persistent_lanes(n) if cfg.persistent else 0
     size = n if lanes else 1
     work = Work(counter=dr.zeros(t.UInt32, 1), outT=dr.zeros(t.Float, size),
-                outAddr=dr.zeros(t.Int32, size),
+                outAddr=dr.zeros(t.Int32, size), outInst=dr.zeros(t.Int32, size) if instanced else None,
                 outStats=tuple(dr.zeros(t.UInt32, n if lanes and stats else 1) for _ in COUNTERS))
     if lanes:
         work.rayIdx = dr.full(t.UInt32, n, lanes)
@@ -95,9 +107,10 @@ def begin(rays, cfg, stats: bool):
             Counters.zeros(L))
 
 
-def refill(rays, work, hitT, hitAddr, count, cfg, stats: bool):
+def refill(rays, work, hitT, hitAddr, count, cfg, stats: bool, hitInst=None):
     """Persistent lanes: write the lane's finished ray (if it had one; its counters too
-    with ``stats``) and take the next ray from the global counter.
+    with ``stats``, its hit's instance with ``hitInst``) and take the next ray from the global
+    counter.
 
     Returns (work, alive, ray, hitT, hitAddr, count) as ``begin``: the new ray, its hit
     state reset, counters reset with ``stats``. The caller restarts its traversal state."""
@@ -106,6 +119,8 @@ def refill(rays, work, hitT, hitAddr, count, cfg, stats: bool):
     had = work.rayIdx < n
     dr.scatter(work.outT, hitT, work.rayIdx, had)
     dr.scatter(work.outAddr, hitAddr, work.rayIdx, had)
+    if hitInst is not None:
+        dr.scatter(work.outInst, hitInst, work.rayIdx, had)
     if stats:
         for buf, c in zip(work.outStats, count.values()):
             dr.scatter(buf, c, work.rayIdx, had)
@@ -118,10 +133,12 @@ def refill(rays, work, hitT, hitAddr, count, cfg, stats: bool):
             dr.full(t.Int32, -1, lanes), count)
 
 
-def results(cfg, stats: bool, work, hitT, hitAddr, count):
-    """(hitT, hitAddr, counters dict or None) a kernel returns."""
+def results(cfg, stats: bool, work, hitT, hitAddr, count, hitInst=None):
+    """(hitT, hitAddr, counters dict or None, hitInst or None) a kernel returns: hitInst the
+    instance of each hit (-1: the top level) where the scene has instances."""
     if cfg.persistent:
         hitT, hitAddr, counters = work.outT, work.outAddr, work.outStats
+        hitInst = work.outInst if hitInst is not None else None
     else:
         counters = count.values()
-    return hitT, hitAddr, dict(zip(COUNTERS, counters)) if stats else None
+    return hitT, hitAddr, dict(zip(COUNTERS, counters)) if stats else None, hitInst

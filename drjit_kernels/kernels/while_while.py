@@ -21,7 +21,9 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from .lane_state import ENTRYPOINT_SENTINEL, begin, refill, results
+from .lane_state import ENTRYPOINT_SENTINEL, LevelState, begin, refill, results
+from ..layout.instances import INSTANCE_EXIT
+from .instance import enter_instance
 from .node_bvh2 import new_stack, pop, push, start, visit_node
 from .syntax import syntax
 from .triangle import intersect_slot, record_buffer
@@ -29,49 +31,63 @@ from .triangle import intersect_slot, record_buffer
 
 @syntax
 def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
-    """(hitT, hitAddr, counters) per ray: the hit distance, the float4 slot of the hit
-    triangle's record (-1 on a miss) and, with ``stats``, per-ray work counters (else
-    None). ``rays`` = (o, d, tmin, tmax, valid), canonical (trace.canonical_rays); invalid
-    rays miss."""
+    """(hitT, hitAddr, counters, hitInst) per ray: the hit distance, the float4 slot of the
+    hit primitive's record (-1 on a miss), with ``stats`` per-ray work counters (else None)
+    and in a scene with instances the instance of the hit (-1: the top level; else None).
+    ``rays`` = (o, d, tmin, tmax, valid), canonical (trace.canonical_rays); invalid rays miss.
+
+    An instance reference in a leaf pushes the node to visit after the leaf, the rest of the
+    leaf and INSTANCE_EXIT, and goes on at its group tree's root with the ray in the group's
+    frame; popping INSTANCE_EXIT brings the world ray back. (Speculative traversal does not
+    apply: a parked leaf would have to remember its level.)"""
     Int32, UInt32 = backend().Int32, backend().UInt32
     nodes, tris, verts = accel.sources(cfg)
     buf = record_buffer(cfg, tris, verts)
     visit = accel.node_step or visit_node
     prims = accel.prims               # None: triangles only, and the triangle-only kernel
+    instances = accel.instances       # None: one level, and the one-level kernel
+    instanced = instances is not None
     stack = new_stack(cfg)
-    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats)
+    work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
     nodeAddr, stackPtr = start(ray, stack)
     leafAddr = dr.zeros(Int32, dr.width(alive))      # parked leaves: < 0 holds one
     leafAddr2 = dr.zeros(Int32, dr.width(alive))
     curLeaf = dr.zeros(Int32, dr.width(alive))
     triAddr = dr.zeros(Int32, dr.width(alive))
+    lvl = LevelState.top(ray) if instanced else None
 
     while alive:
         if cfg.persistent:
             if (nodeAddr == ENTRYPOINT_SENTINEL) & (leafAddr >= 0):
                 work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
-                                                                cfg, stats)
+                                                                cfg, stats, lvl.hitInst if instanced else None)
                 nodeAddr, stackPtr = start(ray, stack)
+                lvl = LevelState.top(ray) if instanced else lvl
 
         # Inner nodes: descend into the nearer hit child, push the farther one.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
-            near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
-            if neither:
+            leaving = (nodeAddr == INSTANCE_EXIT) if instanced else False
+            if leaving:
+                ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
-                nodeAddr = near
-                if both:
-                    stackPtr = push(stack, stackPtr, far)
-            if cfg.postpone >= 1:
-                if (nodeAddr < 0) & (leafAddr >= 0):
-                    leafAddr = nodeAddr
+                near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
+                if neither:
                     nodeAddr, stackPtr = pop(stack, stackPtr)
-            if cfg.postpone >= 2:
-                if (nodeAddr < 0) & (leafAddr2 >= 0):
-                    leafAddr2 = nodeAddr
-                    nodeAddr, stackPtr = pop(stack, stackPtr)
-            if stats:
-                count = count.add(inner_nodes=1, iterations=1)
+                else:
+                    nodeAddr = near
+                    if both:
+                        stackPtr = push(stack, stackPtr, far)
+                if cfg.postpone >= 1:
+                    if (nodeAddr < 0) & (leafAddr >= 0):
+                        leafAddr = nodeAddr
+                        nodeAddr, stackPtr = pop(stack, stackPtr)
+                if cfg.postpone >= 2:
+                    if (nodeAddr < 0) & (leafAddr2 >= 0):
+                        leafAddr2 = nodeAddr
+                        nodeAddr, stackPtr = pop(stack, stackPtr)
+                if stats:
+                    count = count.add(inner_nodes=1, iterations=1)
 
         # Leaves: the parked ones first, then the one in nodeAddr and any popped after it.
         while (curLeaf < 0) | (leafAddr < 0) | (nodeAddr < 0):
@@ -86,17 +102,26 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
                 triAddr = ~curLeaf
                 if stats:
                     count = count.add(leaves=1)
-            terminator, hit, tt = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT, prims=prims)
+            terminator, hit, tt, enter, index = intersect_slot(cfg, buf, UInt32(triAddr), ray, hitT,
+                                                               prims=prims, instanced=instanced)
             if stats:
                 count = count.add(triangle_tests=dr.select(terminator, 0, 1), iterations=1)
             if hit:
                 hitT = tt
                 hitAddr = triAddr
+                lvl = lvl.replace(hitInst=lvl.inst) if instanced else lvl
                 if any_hit:
                     nodeAddr = Int32(ENTRYPOINT_SENTINEL)
                     leafAddr = Int32(0)
                     leafAddr2 = Int32(0)
                     terminator = hit
+            if instanced and (enter & ~hit):
+                stackPtr = push(stack, stackPtr, nodeAddr)           # the node popped on entering the leaf
+                stackPtr = push(stack, stackPtr, ~(triAddr + 3))    # the rest of this leaf
+                stackPtr = push(stack, stackPtr, Int32(INSTANCE_EXIT))
+                nodeAddr, ray = enter_instance(instances, index, lvl.world, cfg)
+                lvl = lvl.replace(inst=Int32(index))
+                terminator = enter
             if terminator:
                 curLeaf = Int32(0)
             else:
@@ -105,4 +130,4 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
         if not cfg.persistent:
             alive = (nodeAddr != ENTRYPOINT_SENTINEL) | (leafAddr < 0)
 
-    return results(cfg, stats, work, hitT, hitAddr, count)
+    return results(cfg, stats, work, hitT, hitAddr, count, lvl.hitInst if instanced else None)

@@ -24,9 +24,10 @@ import numpy as np
 
 from ..backend import backend, upload
 from ..build.bvh import BVH
-from ..build.frame import to_frame, woop_error_ratio
+from ..build.frame import woop_error_ratio
 from .fetch import FetchSources
 from ..memory import bvh2_bytes, check_pack_memory
+from .instances import INSTANCE_EXIT, instance_records, levels, two_level_depth
 from .woop import TERMINATOR_BITS, analytic_records, primitive_records
 
 
@@ -51,6 +52,7 @@ class Bvh2(FetchSources):
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
     woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
     prims: object = None       # Float, 16 per analytic primitive (woop.analytic_records), or None
+    instances: object = None   # Float, 16 per instance (instances.instance_records), or None
 
     @property
     def bytes(self) -> dict:
@@ -62,7 +64,7 @@ class Bvh2(FetchSources):
         return sum(self.bytes.values()) / max(self.n_triangles, 1)
 
 
-def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None):
+def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None, analytic_offset: int = 0):
     """The bvh2 arrays in numpy: nodes (K,16) float32, Woop tris (S,4) float32, raw verts
     (S,4) float32 and tri_index (S,) uint32 (``analytic``: the analytic primitives, in the
     coordinates of ``vertices``)."""
@@ -97,7 +99,7 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None
     ref = bvh.first[leaves][ref_leaf].astype(np.int64) + ref_rank
     prim = bvh.prim_index[ref].astype(np.int64)
     rec = slot_start[leaves][ref_leaf] + 3 * ref_rank
-    w, raw = primitive_records(vertices, faces, analytic, prim)
+    w, raw = primitive_records(vertices, faces, analytic, prim, analytic_offset)
     for k in range(3):
         tris[rec + k] = w[:, k]
         verts[rec + k] = raw[:, k]
@@ -127,25 +129,39 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None
 
 def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64) -> Bvh2:
     """Upload ``bvh`` in the bvh2 layout to the active backend; ``vertices`` are the input's
-    (world) coordinates, the records are in the BVH's frame.
+    (world) coordinates, the records are in the BVH's frame. A two-level BVH (instances) puts
+    its top level first and every group's tree after it in the same buffers.
 
     Raises ValueError when the tree is deeper than a ``stack_size`` stack can hold
-    (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry),
-    and memory.InsufficientMemoryError when the host or device memory the pack needs is
-    not available.
+    (entry 0 holds the sentinel, and each inner node on a path pushes at most one entry;
+    entering an instance pushes two), and memory.InsufficientMemoryError when the host or
+    device memory the pack needs is not available.
     """
-    if bvh.depth > stack_size - 1:
-        raise ValueError(f"the BVH has depth {bvh.depth}, too deep for a traversal stack of "
-                         f"{stack_size} entries (needs stack_size >= {bvh.depth + 1})")
+    depth = two_level_depth(bvh)
+    if depth > stack_size - 1:
+        raise ValueError(f"the BVH has depth {depth}, too deep for a traversal stack of "
+                         f"{stack_size} entries (needs stack_size >= {depth + 1})")
     check_pack_memory(*bvh2_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the bvh2 layout")
-    local = to_frame(vertices, bvh.origin)
-    analytic = bvh.analytic.shifted(bvh.origin) if bvh.analytic is not None else None
-    nodes, tris, verts, tri_index = pack_arrays(bvh, local, faces, analytic)
+    parts, node_rows, slot_rows, roots, ratios, records = [], 0, 0, [], [], []
+    for tree, v, f, a in levels(bvh, vertices, faces):
+        nodes, tris, verts, tri_index = pack_arrays(tree, v, f, a, sum(len(r) // 4 for r in records))
+        code = nodes.view(np.int32)[:, 12:14]
+        code[:] = np.where(code >= 0, code + 4 * node_rows, ~(~code + slot_rows))
+        roots.append(4 * node_rows)
+        parts.append((nodes, tris, verts, tri_index))
+        node_rows, slot_rows = node_rows + len(nodes), slot_rows + len(tris)
+        ratios.append(woop_error_ratio(v, f))
+        if a is not None:
+            records.append(analytic_records(a))
+    nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    if 4 * node_rows >= INSTANCE_EXIT:
+        raise ValueError(f"{node_rows:,} nodes do not fit the bvh2 addresses (below {INSTANCE_EXIT // 4:,})")
     t = backend()
+    inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
     return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),
                 tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
-                n_triangles=int(bvh.n_triangles), depth=int(bvh.depth), stack_size=stack_size,
-                backend=t.name, bvh=bvh, origin=tuple(bvh.origin),
-                woop_ratio=woop_error_ratio(local, faces),
-                prims=upload(analytic_records(analytic), t.Float) if analytic is not None else None)
+                n_triangles=int(bvh.n_triangles), depth=depth, stack_size=stack_size,
+                backend=t.name, bvh=bvh, origin=tuple(bvh.origin), woop_ratio=max(ratios),
+                prims=upload(np.concatenate(records), t.Float) if records else None,
+                instances=upload(inst, t.Float) if inst is not None else None)

@@ -35,9 +35,10 @@ import numpy as np
 from ..backend import backend, upload
 from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
-from ..build.frame import to_frame, woop_error_ratio
+from ..build.frame import woop_error_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
+from .instances import instance_records, levels
 from .woop import analytic_records, primitive_records
 
 WIDTH = 8
@@ -70,6 +71,7 @@ class Cwbvh8(FetchSources):
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
     woop_ratio: float = 0.0    # frame.woop_error_ratio of the triangles
     prims: object = None       # Float, 16 per analytic primitive (woop.analytic_records), or None
+    instances: object = None   # Float, 16 per instance (instances.instance_records), or None
 
     @property
     def bytes(self) -> dict:
@@ -155,7 +157,8 @@ def _unary(count):
     return (1 << count) - 1
 
 
-def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic=None):
+def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic=None,
+                analytic_offset: int = 0):
     """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (3T,4),
     raw verts (3T,4), tri_index (T,) uint32 and the node order (new index -> wide node)."""
     perm = assign_slots(wide)
@@ -220,33 +223,54 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic
     tris = np.zeros((max(T, 1), 3, 4), np.float32)
     verts = np.zeros((max(T, 1), 3, 4), np.float32)
     if T:
-        tris[:T], verts[:T] = primitive_records(vertices, faces, analytic, prim)
+        tris[:T], verts[:T] = primitive_records(vertices, faces, analytic, prim, analytic_offset)
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
 
 
 def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64,
                 wide: WideBVH | None = None) -> Cwbvh8:
     """Collapse ``bvh`` to 8 wide (SAH-optimal, Ylitie et al. Sec. 3.1) and upload it.
-    ``vertices`` are the input's (world) coordinates; the records are in the BVH's frame.
+    ``vertices`` are the input's (world) coordinates; the records are in the BVH's frame. A
+    two-level BVH (instances) puts its top level first and every group's tree after it in
+    the same buffers (childBase and triBase offset by where each tree starts).
 
     Raises ValueError when the wide tree is deeper than a ``stack_size`` stack can hold
-    (each wide level pushes at most one node group), and memory.InsufficientMemoryError
-    when the memory the pack needs is not available.
+    (each wide level pushes at most one node group; entering an instance three entries),
+    and memory.InsufficientMemoryError when the memory the pack needs is not available.
     """
     check_pack_memory(*cwbvh8_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the cwbvh8 layout")
+    trees = levels(bvh, vertices, faces)
     if wide is None:
         wide = collapse_to_wide(bvh, width=WIDTH, max_leaf=MAX_LEAF, vertices=vertices, faces=faces)
-    if wide.depth > stack_size - 1:
-        raise ValueError(f"the 8-wide BVH has depth {wide.depth}, too deep for a traversal stack "
-                         f"of {stack_size} entries (needs stack_size >= {wide.depth + 1})")
-    local = to_frame(vertices, bvh.origin)
-    analytic = bvh.analytic.shifted(bvh.origin) if bvh.analytic is not None else None
-    nodes, tris, verts, tri_index, _ = pack_arrays(wide, local, faces, analytic)
+    wides = [wide] + [collapse_to_wide(tree, width=WIDTH, max_leaf=MAX_LEAF) for tree, *_ in trees[1:]]
+    depth = int(wides[0].depth) if len(wides) == 1 else \
+        int(wides[0].depth) + 3 + max(int(w.depth) for w in wides[1:])
+    if depth > stack_size - 1:
+        raise ValueError(f"the 8-wide BVH has depth {depth}, too deep for a traversal stack "
+                         f"of {stack_size} entries (needs stack_size >= {depth + 1})")
+    parts, n_nodes, n_tris, roots, ratios, records = [], 0, 0, [], [], []
+    for (tree, v, f, a), w in zip(trees, wides):
+        nodes, tris, verts, tri_index, _ = pack_arrays(w, v, f, a, sum(len(r) // 4 for r in records))
+        T = len(tri_index) if len(w.leaf_prims) else 0
+        words = nodes.view(np.uint32)
+        words[:, 4] += n_nodes
+        words[:, 5] += n_tris
+        roots.append(n_nodes)
+        parts.append((nodes, tris[:3 * T], verts[:3 * T], tri_index[:T]))
+        n_nodes, n_tris = n_nodes + len(nodes), n_tris + T
+        ratios.append(woop_error_ratio(v, f))
+        if a is not None:
+            records.append(analytic_records(a))
+    nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    if not len(tri_index):
+        tris, verts, tri_index = np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros(1, np.uint32)
     t = backend()
+    inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
     return Cwbvh8(nodes=upload(nodes.reshape(-1), t.Float), tris=upload(tris.reshape(-1), t.Float),
                   verts=upload(verts.reshape(-1), t.Float), tri_index=upload(tri_index, t.UInt32),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
-                  depth=int(wide.depth), stack_size=stack_size, backend=t.name, bvh=bvh, wide=wide,
-                  origin=tuple(bvh.origin), woop_ratio=woop_error_ratio(local, faces),
-                  prims=upload(analytic_records(analytic), t.Float) if analytic is not None else None)
+                  depth=depth, stack_size=stack_size, backend=t.name, bvh=bvh, wide=wides[0],
+                  origin=tuple(bvh.origin), woop_ratio=max(ratios),
+                  prims=upload(np.concatenate(records), t.Float) if records else None,
+                  instances=upload(inst, t.Float) if inst is not None else None)

@@ -61,12 +61,19 @@ def woopify(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
 ANALYTIC_MARK = np.inf
 
 
-def primitive_records(vertices, faces, analytic, prims):
+#: the kind of an instance reference's marker record (analytic kinds are 1..3).
+INSTANCE = 4
+
+
+def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0):
     """(woop, verts): the (N, 3, 4) float32 records of primitives ``prims`` (ids: triangles
-    0..M-1 of ``faces``, then analytic primitives M.. of ``analytic``), in both triangle
-    arrays; an analytic primitive's is its marker record (ANALYTIC_MARK, kind, index)."""
+    0..M-1 of ``faces``, then analytic primitives M..M+K-1 of ``analytic``, then instance
+    references), in both triangle arrays. An analytic primitive's or instance's is a marker
+    record (ANALYTIC_MARK, kind or INSTANCE, index): its analytic record is number
+    ``analytic_offset + k`` of the scene's, an instance's its index."""
     prims = np.asarray(prims, np.int64)
     m = int(np.shape(faces)[0])
+    n_analytic = len(analytic) if analytic is not None else 0
     woop = np.zeros((len(prims), 3, 4), np.float32)
     verts = np.zeros((len(prims), 3, 4), np.float32)
     tri = prims < m
@@ -75,7 +82,10 @@ def primitive_records(vertices, faces, analytic, prims):
     woop[tri], verts[tri] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     if (~tri).any():
         k = prims[~tri] - m
-        mark = np.stack([np.full(len(k), ANALYTIC_MARK), analytic.kind[k], k, np.zeros(len(k))], axis=1)
+        inst = k >= n_analytic
+        kind = np.where(inst, INSTANCE, analytic.kind[np.minimum(k, n_analytic - 1)] if n_analytic else 0)
+        index = np.where(inst, k - n_analytic, k + analytic_offset)
+        mark = np.stack([np.full(len(k), ANALYTIC_MARK), kind, index, np.zeros(len(k))], axis=1)
         woop[~tri, 0] = verts[~tri, 0] = mark.astype(np.float32)
     return woop, verts
 
