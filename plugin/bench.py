@@ -20,7 +20,7 @@ from drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted
 
 from .compare import Agreement
 from .intersectors import MitsubaIntersector, TravlabIntersector
-from .pipeline import prepared_scene
+from .pipeline import clear_cache as clear_scenes, prepared_scene
 from .primary_rays import film_resolution, primary_rays
 from .scene_triangles import load_scene
 from .timing import kernel_ms, median_ms
@@ -136,6 +136,13 @@ class SceneSetup:
 
 
 _setups = {}
+
+
+def clear_cache():
+    """Forget the prepared scenes and ray sets (and so Mitsuba's scenes: a live scene's shapes
+    stay in Dr.Jit's registry, and every symbolic call on shapes traces one callable per shape)."""
+    _setups.clear()
+    clear_scenes()
 #: scenes whose set-up is kept between calls (tune alternates between its scenes).
 KEEP_SETUPS = 2
 

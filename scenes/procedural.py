@@ -1,12 +1,13 @@
 """Built-in procedural scenes, generated deterministically into a cache as Mitsuba XML + binary PLY.
 
-The one built-in, "hall", is a closed basilica-like interior (nave with a barrel vault, two aisles,
+The first built-in, "hall", is a closed basilica-like interior (nave with a barrel vault, two aisles,
 arcades of columns, clerestory windows, an altar platform, a spiral stair, pews, tables, bookcases,
 chandeliers) plus clutter at many scales. It has what the paper's scenes have: huge and tiny
 triangles side by side, heavy occlusion, a camera inside so nearly every primary ray hits, and
 secondary rays that bounce around a cluttered room. Its size is a parameter: about half of the
 triangle budget goes to the tessellation of the building and its furniture, the rest to clutter, so
-scaling studies keep the same room, camera and AO length at every size.
+scaling studies keep the same room, camera and AO length at every size. The second, "forest"
+(forest.py), is the instancing one.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from . import forest
+from .primitives import box, circle_profile, grid_faces, lathe, rect_profile, ribbon, sphere, sweep, torus, yaw_matrices
 
 GENERATOR_VERSION = 1
 
@@ -45,6 +49,15 @@ BUILTINS: dict[str, Builtin] = {
         ao_radius=5.0,  # ~8% of the hall's length, the proportion of sibenik (250) and dabrovic_sponza (3)
         up="z",
         kind="interior (procedural basilica hall with clutter at many scales)",
+    ),
+    "forest": Builtin(
+        name="forest",
+        default_triangles=120_000_000,       # instanced (the flattened scene's), from ~0.36M unique
+        min_triangles=2_000_000,
+        max_triangles=2_000_000_000,
+        ao_radius=4.0,
+        up="z",
+        kind="outdoor (procedural forest: 5 shapegroups instanced 5,000 times on a terrain)",
     ),
 }
 
@@ -97,114 +110,6 @@ class GeneratedScene:
 
 
 # ----------------------------------------------------------------------------------------------
-# Primitives: (V float64 (n,3), F int64 (m,3)) in local coordinates, outward-facing where closed.
-
-
-def _grid_faces(nu: int, nv: int, wrap_u: bool, wrap_v: bool) -> np.ndarray:
-    """Two triangles per quad of a (nu x nv)-vertex grid, indices i*nv + j, optionally periodic."""
-    cu = nu if wrap_u else nu - 1
-    cv = nv if wrap_v else nv - 1
-    i, j = np.meshgrid(np.arange(cu), np.arange(cv), indexing="ij")
-    i1, j1 = (i + 1) % nu, (j + 1) % nv
-    a, b, c, d = i * nv + j, i1 * nv + j, i1 * nv + j1, i * nv + j1
-    return np.stack([np.stack([a, b, c], -1), np.stack([a, c, d], -1)], 2).reshape(-1, 3)
-
-
-def _box(bottom: bool = True, top: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Unit box [-.5,.5]^2 x [0,1]; faces that would lie on a support or under a lid can be left out."""
-    V = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
-    quads = [(0, 1, 5, 4), (1, 3, 7, 5), (3, 2, 6, 7), (2, 0, 4, 6)]
-    if bottom:
-        quads.append((0, 2, 3, 1))
-    if top:
-        quads.append((4, 5, 7, 6))
-    F = [(a, b, c) for a, b, c, d in quads] + [(a, c, d) for a, b, c, d in quads]
-    return V, np.array(F, np.int64)
-
-
-def _lathe(profile, segments: int, cap_bottom: bool = False, cap_top: bool = False):
-    """Surface of revolution about z of a (r, z) profile with r > 0, closed by fans where asked."""
-    prof = np.asarray(profile, float)
-    phi = np.arange(segments) * (2 * math.pi / segments)
-    r, z = prof[:, 0:1], prof[:, 1:2]
-    V = np.stack([r * np.cos(phi), r * np.sin(phi), np.broadcast_to(z, r.shape[:1] + phi.shape)], -1)
-    V = V.reshape(-1, 3)
-    F = [_grid_faces(len(prof), segments, False, True)[:, ::-1]]
-    ring = np.arange(segments)
-    for on, k, flip in ((cap_bottom, 0, False), (cap_top, len(prof) - 1, True)):
-        if on:
-            c = len(V)
-            V = np.vstack([V, [[0.0, 0.0, prof[k, 1]]]])
-            tri = np.stack([np.full(segments, c), k * segments + (ring + 1) % segments, k * segments + ring], -1)
-            F.append(tri[:, ::-1] if flip else tri)
-    return V, np.vstack(F)
-
-
-def _sphere(segments: int, rings: int):
-    """Unit-diameter UV sphere resting on z=0 (centre at z=.5), with pole fans (no degenerate triangles)."""
-    theta = np.arange(1, rings) * (math.pi / rings)
-    phi = np.arange(segments) * (2 * math.pi / segments)
-    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
-    V = np.stack([st * np.cos(phi), st * np.sin(phi), np.broadcast_to(ct, st.shape[:1] + phi.shape)], -1)
-    V = np.vstack([V.reshape(-1, 3), [[0, 0, 1], [0, 0, -1]]]) * 0.5 + [0, 0, 0.5]
-    n = rings - 1
-    F = [_grid_faces(n, segments, False, True)]
-    ring = np.arange(segments)
-    top, bot = n * segments, n * segments + 1
-    F.append(np.stack([np.full(segments, top), ring, (ring + 1) % segments], -1))
-    last = (n - 1) * segments
-    F.append(np.stack([np.full(segments, bot), last + (ring + 1) % segments, last + ring], -1))
-    return V, np.vstack(F)
-
-
-def _torus(major: float, minor: float, seg_major: int, seg_minor: int):
-    """Torus about z, resting on z=0."""
-    u = np.arange(seg_major) * (2 * math.pi / seg_major)
-    v = np.arange(seg_minor) * (2 * math.pi / seg_minor)
-    rr = major + minor * np.cos(v)[None, :]
-    shape = (seg_major, seg_minor)
-    V = np.stack(
-        [rr * np.cos(u)[:, None], rr * np.sin(u)[:, None], np.broadcast_to(minor * (1 + np.sin(v)), shape)], -1
-    )
-    return V.reshape(-1, 3), _grid_faces(seg_major, seg_minor, True, True)
-
-
-def _sweep(path, normal, binormal, profile, closed_path: bool = False):
-    """Tube of a counter-clockwise 2D profile (k,2) carried along a path (n,3) with frames (normal, binormal).
-
-    Faces point away from the path whichever handedness the frames have.
-    """
-    path, normal, binormal = (np.asarray(a, float) for a in (path, normal, binormal))
-    prof = np.asarray(profile, float)
-    V = path[:, None, :] + prof[None, :, 0:1] * normal[:, None, :] + prof[None, :, 1:2] * binormal[:, None, :]
-    F = _grid_faces(len(path), len(prof), closed_path, True)
-    right_handed = np.dot(np.cross(path[1] - path[0], normal[0]), binormal[0]) > 0
-    return V.reshape(-1, 3), F[:, ::-1] if right_handed else F
-
-
-def _ribbon(lower, upper):
-    """Strip of quads between two polylines (n,3) of matching length."""
-    V = np.stack([np.asarray(lower, float), np.asarray(upper, float)], 1).reshape(-1, 3)
-    return V, _grid_faces(len(lower), 2, False, False)
-
-
-def _circle_profile(radius: float, n: int):
-    a = np.arange(n) * (2 * math.pi / n)
-    return np.stack([radius * np.cos(a), radius * np.sin(a)], -1)
-
-
-def _rect_profile(w: float, h: float):
-    return np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
-
-
-def _yaw(angles) -> np.ndarray:
-    """Rotation matrices about z, (n,3,3) for an array of angles."""
-    a = np.asarray(angles, float)
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
 class _Mesh:
     """Accumulates transformed copies of primitives."""
 
@@ -227,7 +132,7 @@ class _Mesh:
             return
         W = V[None, :, :] * scale[:, None, :]
         if yaw is not None:
-            W = np.einsum("nij,nvj->nvi", _yaw(yaw), W)
+            W = np.einsum("nij,nvj->nvi", yaw_matrices(yaw), W)
         W += translate[:, None, :]
         offs = self.vertex_count + np.arange(n)[:, None, None] * len(V)
         self._v.append(W.reshape(-1, 3))
@@ -238,7 +143,7 @@ class _Mesh:
     def add_box(self, lo, hi, bottom=True, top=True):
         """Axis-aligned box between corners lo and hi."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        self.add(_box(bottom, top), hi - lo, [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+        self.add(box(bottom, top), hi - lo, [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.vstack(self._v).astype(np.float32), np.vstack(self._f).astype(np.uint32)
@@ -257,21 +162,21 @@ def _columns(m: _Mesh, d: float):
     stacks = _seg(6, d, 1)
     shaft_r = 0.45
     z0, z1 = 0.55, COLUMN_TOP - 0.55
-    shaft = _lathe(
+    shaft = lathe(
         [(shaft_r * (1 - 0.12 * (t**2)), z0 + t * (z1 - z0)) for t in np.linspace(0, 1, stacks + 1)], s
     )
-    base_ring = _torus(0.5, 0.1, s, _seg(8, d, 3))
-    capital = _lathe([(0.42, 0.0), (0.55, 0.12), (0.68, 0.3)], s, cap_top=True)
+    base_ring = torus(0.5, 0.1, s, _seg(8, d, 3))
+    capital = lathe([(0.42, 0.0), (0.55, 0.12), (0.68, 0.3)], s, cap_top=True)
     xs = np.arange(0, LENGTH + 0.5 * BAY, BAY)
     for side in (-1, 1):
         y = side * NAVE_HALF
         pos = np.stack([xs, np.full_like(xs, y), np.zeros_like(xs)], -1)
         one = np.ones_like(pos)
-        m.add_many(_box(bottom=False), one * [1.3, 1.3, 0.35], pos)
+        m.add_many(box(bottom=False), one * [1.3, 1.3, 0.35], pos)
         m.add_many(base_ring, one, pos + [0, 0, 0.35])
         m.add_many(shaft, one, pos)
         m.add_many(capital, one, pos + [0, 0, z1])
-        m.add_many(_box(), one * [1.5, 1.5, 0.25], pos + [0, 0, z1 + 0.3])
+        m.add_many(box(), one * [1.5, 1.5, 0.25], pos + [0, 0, z1 + 0.3])
 
 
 def _arcades(m: _Mesh, d: float):
@@ -288,13 +193,13 @@ def _arcades(m: _Mesh, d: float):
         for xc in np.arange(BAY / 2, LENGTH, BAY):
             path = np.stack([xc + r_mid * np.cos(theta), np.full_like(theta, y), spring + r_mid * np.sin(theta)], -1)
             radial = np.stack([np.cos(theta), np.zeros_like(theta), np.sin(theta)], -1)
-            m.add(_sweep(path, radial, np.tile([0.0, 1.0, 0.0], (len(theta), 1)), _rect_profile(thick, depth)))
+            m.add(sweep(path, radial, np.tile([0.0, 1.0, 0.0], (len(theta), 1)), rect_profile(thick, depth)))
             ex = np.stack([xc + r_out * np.cos(inner), np.zeros_like(inner), spring + r_out * np.sin(inner)], -1)
             top = ex.copy()
             top[:, 2] = ARCADE_TOP + 0.3  # into the sill, above the crown of the arch
             for face_y in (y - depth / 2 + 0.02, y + depth / 2 - 0.02):
                 ex[:, 1] = top[:, 1] = face_y
-                m.add(_ribbon(ex, top))
+                m.add(ribbon(ex, top))
         # Clerestory: a sill and a lintel along the whole row, piers at the columns, a mullion per window.
         m.add_box([0, y - 0.3, ARCADE_TOP], [LENGTH, y + 0.3, ARCADE_TOP + 0.4])
         m.add_box([0, y - 0.3, SPRING - 0.4], [LENGTH, y + 0.3, SPRING])
@@ -332,25 +237,25 @@ def _shell(m: _Mesh, d: float):
     gx, gy = np.meshgrid(cx, cy, indexing="ij")
     pos = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], -1)
     size = [LENGTH / nx - gap, WIDTH / ny - gap, TILE_H]
-    m.add_many(_box(bottom=False), np.tile(size, (len(pos), 1)), pos)
+    m.add_many(box(bottom=False), np.tile(size, (len(pos), 1)), pos)
 
     na, nl = _seg(48, d, 12), _seg(30, d, 4)
     th = np.linspace(0, math.pi, na + 1)
     xs = np.linspace(0, LENGTH, nl + 1)
     P = np.stack(np.broadcast_arrays(xs[:, None], NAVE_HALF * np.cos(th)[None], SPRING + NAVE_HALF * np.sin(th)[None]),
                  -1)
-    m.add((P.reshape(-1, 3), _grid_faces(nl + 1, na + 1, False, False)))
+    m.add((P.reshape(-1, 3), grid_faces(nl + 1, na + 1, False, False)))
     for x in np.arange(BAY, LENGTH, BAY):
         path = np.stack([np.full_like(th, x), NAVE_HALF * np.cos(th), SPRING + NAVE_HALF * np.sin(th)], -1)
         radial = np.stack([np.zeros_like(th), np.cos(th), np.sin(th)], -1)
-        m.add(_sweep(path, radial, np.tile([1.0, 0, 0], (len(th), 1)), _rect_profile(0.45, 0.35) + [-0.15, 0]))
+        m.add(sweep(path, radial, np.tile([1.0, 0, 0], (len(th), 1)), rect_profile(0.45, 0.35) + [-0.15, 0]))
 
     for side in (-1, 1):
         beams = np.arange(BAY, LENGTH, BAY)
         y_in, y_out = side * (NAVE_HALF + 0.3), side * (H - 0.01)
         lo, hi = min(y_in, y_out), max(y_in, y_out)
         pos = np.stack([beams, np.full_like(beams, (lo + hi) / 2), np.full_like(beams, ARCADE_TOP - 0.42)], -1)
-        m.add_many(_box(), np.tile([0.3, hi - lo, 0.4], (len(beams), 1)), pos)
+        m.add_many(box(), np.tile([0.3, hi - lo, 0.4], (len(beams), 1)), pos)
         # Blind windows on the outer wall: a frame and a pane standing just off the wall, one per bay.
         for xc in np.arange(BAY / 2, LENGTH, BAY):
             w0 = side * H
@@ -369,12 +274,12 @@ def _rose_window(m: _Mesh, d: float):
     """A rose window on the far end wall: rings and spokes of swept tubes, facing the camera."""
     cx, cz, R = LENGTH - 0.12, SPRING + 1.5, 3.6
     n_path = _seg(96, d, 24)
-    prof = _circle_profile(0.09, _seg(8, d, 4))
+    prof = circle_profile(0.09, _seg(8, d, 4))
     a = np.arange(n_path) * (2 * math.pi / n_path)
     for rad in (R, 0.62 * R, 0.25 * R):
         path = np.stack([np.full_like(a, cx), rad * np.cos(a), cz + rad * np.sin(a)], -1)
         radial = np.stack([np.zeros_like(a), np.cos(a), np.sin(a)], -1)
-        m.add(_sweep(path, radial, np.tile([1.0, 0, 0], (n_path, 1)), prof, closed_path=True))
+        m.add(sweep(path, radial, np.tile([1.0, 0, 0], (n_path, 1)), prof, closed_path=True))
     spokes = 12
     t = np.linspace(0.25 * R, R, _seg(8, d, 2) + 1)
     for k in range(spokes):
@@ -382,7 +287,7 @@ def _rose_window(m: _Mesh, d: float):
         e = np.array([0.0, math.cos(ang), math.sin(ang)])
         path = np.array([cx, 0, cz]) + t[:, None] * e
         nrm = np.tile([0.0, -e[2], e[1]], (len(t), 1))
-        m.add(_sweep(path, nrm, np.tile([1.0, 0, 0], (len(t), 1)), prof))
+        m.add(sweep(path, nrm, np.tile([1.0, 0, 0], (len(t), 1)), prof))
 
 
 def _altar(m: _Mesh, d: float):
@@ -392,10 +297,10 @@ def _altar(m: _Mesh, d: float):
         m.add_box([x0 + k * tread, -half, k * rise], [LENGTH - 0.01, half, (k + 1) * rise], bottom=False)
     top = ALTAR_STEPS * rise
     m.add_box([53.2, -1.6, top], [54.4, 1.6, top + 1.0], bottom=False)
-    stick = _lathe([(0.09, 0), (0.03, 0.05), (0.025, 0.3), (0.06, 0.33), (0.02, 0.36)], _seg(16, d, 6),
+    stick = lathe([(0.09, 0), (0.03, 0.05), (0.025, 0.3), (0.06, 0.33), (0.02, 0.36)], _seg(16, d, 6),
                    cap_top=True)
-    candle = _lathe([(0.02, 0), (0.02, 0.15)], _seg(12, d, 6), cap_top=True)
-    flame = _sphere(_seg(10, d, 6), _seg(6, d, 4))
+    candle = lathe([(0.02, 0), (0.02, 0.15)], _seg(12, d, 6), cap_top=True)
+    flame = sphere(_seg(10, d, 6), _seg(6, d, 4))
     ys = np.linspace(-1.3, 1.3, 7)
     pos = np.stack([np.full_like(ys, 53.8), ys, np.full_like(ys, top + 1.0 + EPS)], -1)
     one = np.ones_like(pos)
@@ -403,7 +308,7 @@ def _altar(m: _Mesh, d: float):
     m.add_many(candle, one, pos + [0, 0, 0.36])
     m.add_many(flame, one * [0.03, 0.03, 0.05], pos + [0, 0, 0.51 + EPS])
 
-    pedestal = _lathe([(0.6, 0), (0.5, 0.15), (0.35, 0.25), (0.3, 1.1), (0.5, 1.2)], _seg(32, d, 8), cap_top=True)
+    pedestal = lathe([(0.6, 0), (0.5, 0.15), (0.35, 0.25), (0.3, 1.1), (0.5, 1.2)], _seg(32, d, 8), cap_top=True)
     m.add(pedestal, translate=[57.0, 0, top])
     p, q, R, r, tube = 3, 5, 1.1, 0.45, 0.12
     n = _seg(600, d, 60)
@@ -420,20 +325,20 @@ def _altar(m: _Mesh, d: float):
     # Stand the knot upright (its axis along x, facing the nave) on the pedestal.
     rot = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]], float)
     centre = np.array([57.0, 0, top + 1.2 + R + r + tube + 0.02])
-    V, F = _sweep(path @ rot.T, nrm @ rot.T, binrm @ rot.T, _circle_profile(tube, _seg(16, d, 6)), closed_path=True)
+    V, F = sweep(path @ rot.T, nrm @ rot.T, binrm @ rot.T, circle_profile(tube, _seg(16, d, 6)), closed_path=True)
     m.add((V + centre, F))
 
 
 def _spiral_stair(m: _Mesh, d: float):
     """A spiral stair in the far corner of one aisle: newel, wedge treads, balusters, helical handrail."""
     cx, cy, steps, rise, turn = 56.5, 9.0, 34, 0.26, math.radians(22)
-    m.add(_lathe([(0.16, 0), (0.16, steps * rise + 1.0)], _seg(16, d, 6), cap_top=True), translate=[cx, cy, 0])
+    m.add(lathe([(0.16, 0), (0.16, steps * rise + 1.0)], _seg(16, d, 6), cap_top=True), translate=[cx, cy, 0])
     k = np.arange(steps)
     ang = k * turn
     radial = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
     pos = np.array([cx, cy, 0]) + 0.75 * radial + np.stack([0 * k, 0 * k, (k + 1) * rise - 0.06], -1)
-    m.add_many(_box(), np.tile([1.2, 0.42, 0.06], (steps, 1)), pos, ang)
-    bal = _lathe([(0.015, 0), (0.015, 0.9)], _seg(8, d, 4))
+    m.add_many(box(), np.tile([1.2, 0.42, 0.06], (steps, 1)), pos, ang)
+    bal = lathe([(0.015, 0), (0.015, 0.9)], _seg(8, d, 4))
     m.add_many(bal, np.ones((steps, 3)), np.array([cx, cy, 0]) + 1.28 * radial + pos * [0, 0, 1] + [0, 0, 0.06])
     n = _seg(12 * steps, d, 3 * steps)
     a = np.linspace(0, (steps - 1) * turn, n)
@@ -442,7 +347,7 @@ def _spiral_stair(m: _Mesh, d: float):
     out = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], -1)
     tangent = np.gradient(path, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    m.add(_sweep(path, out, np.cross(tangent, out), _circle_profile(0.03, _seg(8, d, 4))))
+    m.add(sweep(path, out, np.cross(tangent, out), circle_profile(0.03, _seg(8, d, 4))))
 
 
 def _pews(m: _Mesh):
@@ -456,31 +361,31 @@ def _pews(m: _Mesh):
     for yc in (-PEW_YC, PEW_YC):
         for dx, hy, z, sx, sz in parts:
             pos = np.stack([xs + dx, np.full_like(xs, yc), np.full_like(xs, z)], -1)
-            m.add_many(_box(bottom=z > 0), np.tile([sx, 2 * hy, sz], (len(xs), 1)), pos)
+            m.add_many(box(bottom=z > 0), np.tile([sx, 2 * hy, sz], (len(xs), 1)), pos)
         for ye in (yc - 2.08, yc + 2.08):
             pos = np.stack([xs, np.full_like(xs, ye), np.zeros_like(xs)], -1)
-            m.add_many(_box(bottom=False), np.tile([0.6, 0.06, 1.0], (len(xs), 1)), pos)
+            m.add_many(box(bottom=False), np.tile([0.6, 0.06, 1.0], (len(xs), 1)), pos)
 
 
 def _tables_and_chairs(m: _Mesh, d: float, rng: np.random.Generator):
     """Tables with chairs around them in both aisles."""
-    leg = _lathe([(0.035, 0), (0.025, 0.7)], _seg(10, d, 4))
-    chair_leg = _lathe([(0.018, 0), (0.018, 0.44)], _seg(8, d, 4))
+    leg = lathe([(0.035, 0), (0.025, 0.7)], _seg(10, d, 4))
+    chair_leg = lathe([(0.018, 0), (0.018, 0.44)], _seg(8, d, 4))
     for side in (-1, 1):
         for x in TABLE_XS:
             y = side * TABLE_Y
             yaw = rng.uniform(-0.08, 0.08)
-            R = _yaw([yaw])[0]
-            m.add(_box(), [2.0, 1.0, 0.05], [x, y, 0.7], yaw)
+            R = yaw_matrices([yaw])[0]
+            m.add(box(), [2.0, 1.0, 0.05], [x, y, 0.7], yaw)
             off = np.array([[0.9, 0.42, 0], [-0.9, 0.42, 0], [0.9, -0.42, 0], [-0.9, -0.42, 0]]) @ R.T
             m.add_many(leg, np.ones((4, 3)), off + [x, y, 0])
             for cxo in (-0.5, 0.5):
                 for sgn in (-1, 1):
                     cyaw = yaw + (0 if sgn < 0 else math.pi) + rng.uniform(-0.3, 0.3)
                     cpos = np.array([x, y, 0]) + R @ [cxo + rng.uniform(-0.1, 0.1), sgn * 0.85, 0]
-                    Rc = _yaw([cyaw])[0]
-                    m.add(_box(), [0.44, 0.44, 0.04], cpos + [0, 0, 0.44], cyaw)
-                    m.add(_box(), [0.42, 0.04, 0.5], cpos + Rc @ [0, -0.19, 0.47], cyaw)
+                    Rc = yaw_matrices([cyaw])[0]
+                    m.add(box(), [0.44, 0.44, 0.04], cpos + [0, 0, 0.44], cyaw)
+                    m.add(box(), [0.42, 0.04, 0.5], cpos + Rc @ [0, -0.19, 0.47], cyaw)
                     loff = np.array([[0.19, 0.19, 0], [-0.19, 0.19, 0], [0.19, -0.19, 0], [-0.19, -0.19, 0]]) @ Rc.T
                     m.add_many(chair_leg, np.ones((4, 3)), loff + cpos)
 
@@ -508,15 +413,15 @@ def _bookcases(m: _Mesh, d: float, rng: np.random.Generator):
             heights = rng.uniform(0.2, 0.38, nb)
             depths = rng.uniform(0.22, 0.32, nb)
             pos = np.stack([xs, np.full(nb, (ylo + yhi) / 2), np.full(nb, z + 0.03 + EPS)], -1)
-            m.add_many(_box(), np.stack([widths * 0.97, depths, heights], -1), pos)
+            m.add_many(box(), np.stack([widths * 0.97, depths, heights], -1), pos)
 
 
 def _chandeliers(m: _Mesh, d: float):
     """Rings of candles hanging from the vault by three rods each."""
-    ring = _torus(1.1, 0.05, _seg(48, d, 12), _seg(8, d, 4))
-    candle = _lathe([(0.03, 0), (0.03, 0.2)], _seg(10, d, 5), cap_top=True)
-    flame = _sphere(_seg(8, d, 5), _seg(6, d, 3))
-    rod = _lathe([(0.012, 0), (0.012, 1.0)], _seg(6, d, 3))
+    ring = torus(1.1, 0.05, _seg(48, d, 12), _seg(8, d, 4))
+    candle = lathe([(0.03, 0), (0.03, 0.2)], _seg(10, d, 5), cap_top=True)
+    flame = sphere(_seg(8, d, 5), _seg(6, d, 3))
+    rod = lathe([(0.012, 0), (0.012, 1.0)], _seg(6, d, 3))
     z = 7.0
     for x in (14.0, 26.0, 38.0):
         m.add(ring, translate=[x, 0, z])
@@ -557,7 +462,7 @@ def _crates(m: _Mesh, rng: np.random.Generator):
                 size.append([s, s, s * rng.uniform(0.7, 1.0)])
                 yaw.append(rng.uniform(-0.2, 0.2))
                 h += size[-1][2] + EPS
-    m.add_many(_box(), size, pos, np.asarray(yaw))
+    m.add_many(box(), size, pos, np.asarray(yaw))
 
 
 def _structure(d: float, seed: int) -> _Mesh:
@@ -588,22 +493,22 @@ _KIND_P = np.array([0.28, 0.16, 0.14, 0.1, 0.1, 0.12, 0.1])
 def _clutter_template(kind: str, s: int):
     """Unit-size template of a clutter kind at tessellation level s, inside [-.5,.5]^2 x [0,1]."""
     if kind == "box":
-        return _box()
+        return box()
     if kind == "sphere":
-        return _sphere(s, max(3, s // 2))
+        return sphere(s, max(3, s // 2))
     if kind == "cylinder":
-        return _lathe([(0.5, 0), (0.5, 1)], s, cap_bottom=True, cap_top=True)
+        return lathe([(0.5, 0), (0.5, 1)], s, cap_bottom=True, cap_top=True)
     if kind == "cone":
-        return _lathe([(0.5, 0), (0.02, 1)], s, cap_bottom=True, cap_top=True)
+        return lathe([(0.5, 0), (0.02, 1)], s, cap_bottom=True, cap_top=True)
     if kind == "torus":
-        return _torus(0.35, 0.15, s, max(4, s // 2))
+        return torus(0.35, 0.15, s, max(4, s // 2))
     k = max(3, s // 2)
     t = np.linspace(0, 1, k + 1)
     if kind == "vase":
         r = 0.28 + 0.2 * np.sin(np.pi * (0.15 + 0.85 * t)) ** 2 - 0.1 * t
-        return _lathe(np.stack([r, t], -1), s, cap_bottom=True)
+        return lathe(np.stack([r, t], -1), s, cap_bottom=True)
     r = np.where(t < 0.6, 0.5, np.maximum(0.16, 0.5 - (t - 0.6) * 1.6))
-    return _lathe(np.stack([r, t], -1), s, cap_bottom=True, cap_top=True)
+    return lathe(np.stack([r, t], -1), s, cap_bottom=True, cap_top=True)
 
 
 def _supports() -> tuple[np.ndarray, np.ndarray]:
@@ -744,12 +649,19 @@ def write_ply(path: os.PathLike | str, vertices: np.ndarray, faces: np.ndarray) 
     _atomic_write(Path(path), header + V.tobytes() + rec.tobytes())
 
 
-def scene_xml(mesh_file: str, shape_id: str, origin, target, up, fov: float, comment: str = "") -> str:
-    """A Mitsuba 3 scene in the style of the benchmark scenes: one PLY, gray twosided diffuse, constant sky."""
+def scene_xml(mesh_file: str, shape_id: str, origin, target, up, fov: float, comment: str = "",
+              body: str | None = None) -> str:
+    """A Mitsuba 3 scene in the style of the benchmark scenes: one PLY (or the shapes of
+    ``body``, which may refer to the bsdf "gray"), gray twosided diffuse, constant sky."""
     def vec(v):
         return ", ".join(f"{float(c):g}" for c in v)
 
     head = f"<!-- {comment} -->\n" if comment else ""
+    shapes = body if body is not None else f"""    <shape type="ply" id="{shape_id}">
+        <string name="filename" value="{mesh_file}"/>
+        <boolean name="face_normals" value="true"/>
+        <ref id="gray"/>
+    </shape>"""
     return f"""{head}<scene version="3.0.0">
     <default name="spp" value="1"/>
     <default name="resx" value="1024"/>
@@ -777,11 +689,7 @@ def scene_xml(mesh_file: str, shape_id: str, origin, target, up, fov: float, com
         </bsdf>
     </bsdf>
 
-    <shape type="ply" id="{shape_id}">
-        <string name="filename" value="{mesh_file}"/>
-        <boolean name="face_normals" value="true"/>
-        <ref id="gray"/>
-    </shape>
+{shapes}
 
     <emitter type="constant">
         <rgb name="radiance" value="1.0"/>
@@ -817,6 +725,8 @@ def generate(name: str = "hall", triangles: int | None = None, cache_dir: os.Pat
         except (ValueError, KeyError):
             pass
 
+    if name == "forest":
+        return _generate_forest(info, target, folder)
     mesh = build_hall(target)
     (folder / "meshes").mkdir(parents=True, exist_ok=True)
     write_ply(folder / "meshes" / f"{name}.ply", mesh.vertices, mesh.faces)
@@ -838,6 +748,34 @@ def generate(name: str = "hall", triangles: int | None = None, cache_dir: os.Pat
                      mesh.fov, comment)
     _atomic_write(xml, text.encode())
     return GeneratedScene(name, xml, int(len(mesh.faces)), target, info.ao_radius, info.up)
+
+
+def _generate_forest(info, target: int, folder: Path) -> GeneratedScene:
+    """The forest's PLYs (the terrain and one per group), its facts and its XML (last)."""
+    f = forest.build_forest(target)
+    write_ply(folder / "meshes" / "terrain.ply", *f.terrain)
+    for name, (v, faces) in f.groups.items():
+        write_ply(folder / "meshes" / f"{name}.ply", v, faces)
+    lo, hi = forest.bounds(f)
+    facts = {
+        "triangles": f.instanced_triangles,
+        "unique_triangles": f.unique_triangles,
+        "instances": len(f.instances),
+        "target_triangles": target,
+        "kind": info.kind,
+        "up": info.up,
+        "ao_radius": info.ao_radius,
+        "generator_version": GENERATOR_VERSION,
+        "bbox": [lo.tolist(), hi.tolist()],
+        "source": "generated by travlab (scenes.forest)",
+    }
+    _atomic_write(folder / "scene.json", (json.dumps(facts, indent=1) + "\n").encode())
+    comment = (f"travlab built-in scene 'forest', generator v{GENERATOR_VERSION}: {f.instanced_triangles} "
+               f"instanced triangles from {f.unique_triangles} unique ones in {len(f.instances)} instances")
+    text = scene_xml("", "forest", f.camera_origin, f.camera_target, f.camera_up, f.fov, comment,
+                     body=forest.xml_body(f))
+    _atomic_write(folder / "scene.xml", text.encode())
+    return GeneratedScene("forest", folder / "scene.xml", f.instanced_triangles, target, info.ao_radius, info.up)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

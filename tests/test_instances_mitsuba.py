@@ -5,6 +5,8 @@ kernels find the same hits and primitives as Mitsuba's intersector (Embree's ins
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,17 @@ from plugin.bench import BenchOptions, bench_scene  # noqa: E402
 from scenes.search import SceneRef  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
+
+
+@pytest.fixture(autouse=True)
+def forget_scenes():
+    """Drop the instanced scenes after each test: a live Mitsuba scene's shapes stay in
+    Dr.Jit's registry, and every later symbolic call on shapes (Mitsuba's ray_intersect in
+    other tests) would trace a callable for each of its thousands of instances."""
+    yield
+    import plugin.bench
+    plugin.bench.clear_cache()
+    gc.collect()
 
 CONFIGS = ("baseline", "baseline:triangle_test=moller_trumbore", "baseline:layout=cwbvh8:int_minmax=true",
            "baseline:layout=cwbvh8:triangle_test=watertight:loop=if_if", "baseline:loop=if_if:persistent=true")

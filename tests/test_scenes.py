@@ -111,7 +111,7 @@ def test_path_inside_a_scenes_directory_uses_its_manifest(scene_dirs):
 def test_list_scenes_builtins_first_each_name_once(scene_dirs):
     names = [r.name for r in list_scenes(generate=False)]
     assert names[0] == scenes.DEFAULT_SCENE == "hall"
-    assert names == ["hall", "alpha", "shared", "beta"]
+    assert names == ["hall", "forest", "alpha", "shared", "beta"]
 
 
 def test_unknown_name_lists_known_scenes_and_where_it_looked(scene_dirs):
