@@ -16,7 +16,7 @@ from drjit_kernels.build.instances import Group, Instances
 from drjit_kernels.trace import resolve_test
 
 from checks import random_soup
-from oracle import NO_HIT, Crossings, closest_hit_failures, any_hit_failures
+from oracle import NO_HIT, Crossings, closest_hit_failures
 from test_analytic import AnalyticOracle, random_prims
 
 F32 = np.float32
