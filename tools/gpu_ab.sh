@@ -8,7 +8,8 @@ wheels=${1:?wheels folder}; scenes=${2:?scenes folder}; old=${3:?old source tree
 configs=${5:-baseline,auto,kepler,baseline:triangle_test=moller_trumbore,baseline:layout=cwbvh8:int_minmax=true}
 rounds=${6:-2}
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheels"/*.whl
-export PYTHONPATH=/tmp/site:$PWD TRAVLAB_SCENES=$scenes TRAVLAB_CACHE=/tmp/travlab-cache
+# site_extra: pure-Python packages the wheels do not bring (rich, for the tables), if there
+export PYTHONPATH=/tmp/site:$(realpath "$wheels")/site_extra:$PWD TRAVLAB_SCENES=$scenes TRAVLAB_CACHE=/tmp/travlab-cache
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu.txt"
 if python3 -c "import pytest" 2>/dev/null; then
