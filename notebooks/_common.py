@@ -242,15 +242,15 @@ def setup_fresh() -> Fresh:
     add_shared_scenes()
     import mitsuba as mi
     mi.set_variant(VARIANT)
-    import plugin
+    from travlab import plugin
     plugin.use_variant(VARIANT)
-    from drjit_kernels.device import device_name
+    from travlab.drjit_kernels.device import device_name
     return Fresh(VARIANT, device_name(VARIANT))
 
 
 def find_scene(*names):
     """The first of ``names`` that resolves (shared benchmark scenes first, then built-ins)."""
-    from scenes.search import SceneError, resolve
+    from travlab.scenes.search import SceneError, resolve
     for name in names:
         try:
             return resolve(name)

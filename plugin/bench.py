@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import drjit as dr
 import numpy as np
 
-import drjit_kernels as dk
-from drjit_kernels.config import parse_config_spec
-from drjit_kernels.memory import check_trace_memory
-from drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.config import parse_config_spec
+from travlab.drjit_kernels.memory import check_trace_memory
+from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
 
 from .compare import Agreement
 from .intersectors import MitsubaIntersector, TravlabIntersector

@@ -1,6 +1,6 @@
 """BVH quality and build speed per builder and scene, as one JSON document.
 
-    python -m plugin.builders_report --out results/llvm/builders.json sibenik crytek_sponza lego
+    python -m travlab.plugin.builders_report --out results/llvm/builders.json sibenik crytek_sponza lego
 
 Every (scene, builder) is built afresh (the disk cache is bypassed, so the
 times are build times) and reported with ``BVH.stats()``: SAH cost under the
@@ -45,9 +45,9 @@ def load_average():
 
 def scene_mesh(name: str):
     """(SceneRef, vertices, faces) of a scene name or path, as travlab's benchmark loads it."""
-    import plugin
-    from plugin.scene_triangles import scene_triangles
-    from scenes.search import resolve
+    from travlab import plugin
+    from travlab.plugin.scene_triangles import scene_triangles
+    from travlab.scenes.search import resolve
 
     plugin.use_variant("llvm_ad_rgb")
     ref = resolve(name)
@@ -57,7 +57,7 @@ def scene_mesh(name: str):
 
 def measure(vertices, faces, builder: str) -> dict:
     """One uncached build's statistics."""
-    import drjit_kernels as dk
+    from travlab import drjit_kernels as dk
 
     bvh = dk.build(vertices, faces, builder=builder, cache=False)
     stats = bvh.stats()
@@ -103,7 +103,7 @@ def report(scenes, builders=BUILDERS, echo=print) -> dict:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m plugin.builders_report", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m travlab.plugin.builders_report", description=__doc__.split("\n\n")[0])
     p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene name (from $TRAVLAB_SCENES) or path")
     p.add_argument("--out", required=True, help="JSON file to write (atomically)")
     p.add_argument("--builders", default=",".join(BUILDERS), help="comma-separated builders")
@@ -112,7 +112,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    from drjit_kernels.build import BUILDERS as AVAILABLE
+    from travlab.drjit_kernels.build import BUILDERS as AVAILABLE
 
     from .atomic_file import write_json
 

@@ -61,14 +61,14 @@ def parser() -> argparse.ArgumentParser:
     tn.add_argument("--json", metavar="PATH", help="also write every measurement as JSON")
 
     sub.add_parser("scenes", help="list the scenes travlab knows")
-    from plugin import render_cli
+    from travlab.plugin import render_cli
     render_cli.add_parser(sub)
     return p
 
 
 def cmd_scenes(args, console):
     from rich.table import Table
-    from scenes.search import list_scenes
+    from travlab.scenes.search import list_scenes
     table = Table(title="travlab scenes")
     for col in ("name", "source", "triangles", "ao_radius", "path"):
         table.add_column(col)
@@ -81,19 +81,19 @@ def cmd_scenes(args, console):
 
 
 def cmd_bench(args, console):
-    import plugin
-    from plugin.bench import BenchOptions, bench_scene
-    from plugin.progress import BenchProgress
-    from plugin.report import print_ablation, print_table, result_document
-    from scenes.search import DEFAULT_SCENE, resolve
+    from travlab import plugin
+    from travlab.plugin.bench import BenchOptions, bench_scene
+    from travlab.plugin.progress import BenchProgress
+    from travlab.plugin.report import print_ablation, print_table, result_document
+    from travlab.scenes.search import DEFAULT_SCENE, resolve
 
     variant = plugin.use_variant(args.variant)
     cuda = variant.startswith("cuda")
-    from drjit_kernels.config import parse_config_spec
+    from travlab.drjit_kernels.config import parse_config_spec
     overrides = flag_overrides(args)
     configs = tuple(x.strip() for x in args.configs.split(",") if x.strip())
     if args.ablate:
-        from drjit_kernels.config import ablation_specs
+        from travlab.drjit_kernels.config import ablation_specs
         configs = tuple(dict.fromkeys(configs + tuple(ablation_specs(args.ablate))))
     for spec in configs:
         parse_config_spec(spec, **overrides)          # fail early on bad presets or flags
@@ -103,7 +103,7 @@ def cmd_bench(args, console):
                         batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
                         skip_unsupported=args.skip_unsupported, drop_nonfinite=args.drop_nonfinite,
                         overrides=overrides)
-    from drjit_kernels.build import BUILDERS
+    from travlab.drjit_kernels.build import BUILDERS
     builders = [b.strip() for b in args.builder.split(",") if b.strip()]
     for b in builders:
         if b not in BUILDERS:
@@ -111,14 +111,14 @@ def cmd_bench(args, console):
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
     rows, failed, interrupted = [], [], False
     started = datetime.datetime.now(datetime.timezone.utc)
-    from plugin.bench import work_units
+    from travlab.plugin.bench import work_units
     with BenchProgress(console) as progress:
         progress.plan(work_units(opts, len(refs) * len(builders)))
         for ref, builder in ((r, b) for r in refs for b in builders):
             try:
                 bench_scene(ref, dataclasses.replace(opts, builder=builder), progress, rows)
                 if args.json:      # after each scene: a kill later keeps what is done
-                    from plugin.atomic_file import write_json
+                    from travlab.plugin.atomic_file import write_json
                     write_json(args.json, {**result_document(rows, variant, opts, started),
                                            "failed_scenes": failed, "partial": True})
             except KeyboardInterrupt:
@@ -139,7 +139,7 @@ def cmd_bench(args, console):
     if args.ablate:
         print_ablation(console, doc, args.ablate)
     if args.json:
-        from plugin.atomic_file import write_json
+        from travlab.plugin.atomic_file import write_json
         write_json(args.json, doc)
         console.print(f"wrote {args.json}" + (" (partial: interrupted)" if interrupted else ""))
     if interrupted:
@@ -151,12 +151,12 @@ def cmd_bench(args, console):
 def cmd_tune(args, console):
     import datetime as _dt
 
-    import plugin
-    from plugin.bench import BenchOptions
-    from plugin.progress import BenchProgress
-    from plugin.report import result_document
-    from plugin.tune import run_tune
-    from scenes.search import DEFAULT_SCENE, resolve
+    from travlab import plugin
+    from travlab.plugin.bench import BenchOptions
+    from travlab.plugin.progress import BenchProgress
+    from travlab.plugin.report import result_document
+    from travlab.plugin.tune import run_tune
+    from travlab.scenes.search import DEFAULT_SCENE, resolve
 
     variant = plugin.use_variant(args.variant)
     cuda = variant.startswith("cuda")
@@ -172,7 +172,7 @@ def cmd_tune(args, console):
     console.print(f"best: baseline{''.join(f':{k}={v}' for k, v in changed.items())} "
                   f"({best:.2f} MRays/s geometric mean); stored for 'auto' in {path}")
     if args.json:
-        from plugin.atomic_file import write_json
+        from travlab.plugin.atomic_file import write_json
         doc = result_document(rows, variant, opts, started)
         doc["tuned_flags"] = flags
         write_json(args.json, doc)
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         if args.command == "tune":
             return cmd_tune(args, console)
         if args.command == "render":
-            from plugin import render_cli
+            from travlab.plugin import render_cli
             return render_cli.run(args, console)
         return cmd_bench(args, console)
     except (ValueError, OSError, MemoryError) as e:

@@ -38,7 +38,7 @@ def positive_int(text: str):
 def add_flag_options(parser, what: str):
     """One ``--flag-name VALUE`` option per TraversalConfig field, with its help and valid
     values from the dataclass; ``what`` says what it overrides ("every config", ...)."""
-    from drjit_kernels.config import CHOICES, DEFAULTS, DOCS, FIELDS
+    from travlab.drjit_kernels.config import CHOICES, DEFAULTS, DOCS, FIELDS
     group = parser.add_argument_group("traversal flags", f"each overrides the flag for {what}")
     for name in FIELDS:
         valid = CHOICES.get(name)
@@ -49,6 +49,6 @@ def add_flag_options(parser, what: str):
 
 def flag_overrides(args) -> dict:
     """The flags given on the command line, parsed and typed."""
-    from drjit_kernels.config import FIELDS, parse_value
+    from travlab.drjit_kernels.config import FIELDS, parse_value
     return {name: parse_value(name, getattr(args, f"flag_{name}")) for name in FIELDS
             if getattr(args, f"flag_{name}", None) is not None}

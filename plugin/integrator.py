@@ -42,11 +42,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-import drjit_kernels as dk
-from drjit_kernels.build import BUILDERS
-from drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
-from drjit_kernels.rays.morton import morton_pixel_order
-from drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build import BUILDERS
+from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
+from travlab.drjit_kernels.rays.morton import morton_pixel_order
+from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
 
 from .intersectors import MitsubaIntersector, TravlabIntersector
 from .pipeline import prepared_scene

@@ -13,10 +13,10 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-import drjit_kernels as dk
-from drjit_kernels import NO_HIT
-from drjit_kernels.kernels.lane_state import COUNTERS
-from drjit_kernels.trace import finish_hits, launch, prepare_rays, resolve_test
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels import NO_HIT
+from travlab.drjit_kernels.kernels.lane_state import COUNTERS
+from travlab.drjit_kernels.trace import finish_hits, launch, prepare_rays, resolve_test
 
 from .mitsuba_trace import mitsuba_any, mitsuba_closest
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from drjit_kernels import Rays
+from travlab.drjit_kernels import Rays
 
 
 def mitsuba_ray(rays: Rays) -> mi.Ray3f:

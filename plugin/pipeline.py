@@ -18,9 +18,9 @@ from time import perf_counter
 import mitsuba as mi
 import numpy as np
 
-import drjit_kernels as dk
-from drjit_kernels.rays.secondary import secondary_rays
-from drjit_kernels.trace import check_accel
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.rays.secondary import secondary_rays
+from travlab.drjit_kernels.trace import check_accel
 
 from .scene_triangles import finite_box, scene_triangles
 

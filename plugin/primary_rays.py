@@ -6,8 +6,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from drjit_kernels import Rays
-from drjit_kernels.rays.morton import morton_pixel_order
+from travlab.drjit_kernels import Rays
+from travlab.drjit_kernels.rays.morton import morton_pixel_order
 
 
 def film_resolution(scene) -> tuple[int, int]:

@@ -141,8 +141,8 @@ def run(args, console) -> int:
     """Render, write the requested files, print a summary; 0 on success."""
     import mitsuba as mi
 
-    import plugin
-    from scenes.search import resolve
+    from travlab import plugin
+    from travlab.scenes.search import resolve
 
     from . import image_io
     from .progress import BenchProgress

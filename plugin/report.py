@@ -8,7 +8,7 @@ from importlib import metadata
 import drjit as dr
 import mitsuba as mi
 
-from drjit_kernels.device import device_name
+from travlab.drjit_kernels.device import device_name
 
 
 def travlab_version() -> str:

@@ -1,6 +1,6 @@
 """Markdown tables from committed result files, for the README and notes:
 
-    python -m plugin.results_table results/llvm/bench_presets.json [--configs kepler,auto]
+    python -m travlab.plugin.results_table results/llvm/bench_presets.json [--configs kepler,auto]
 
 Every number printed comes from the file, which names the device and holds Mitsuba's
 figures from the same run.

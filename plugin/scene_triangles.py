@@ -142,8 +142,8 @@ def _group(group, skip_unsupported):
     """(drjit_kernels Group, child offsets, unsupported children) of a Mitsuba shapegroup:
     its meshes' triangles then its analytic shapes, each child's first id in the group in
     Mitsuba's child order (``pi.shape_index``)."""
-    from drjit_kernels.build.analytic import KINDS, AnalyticPrims
-    from drjit_kernels.build.instances import Group
+    from travlab.drjit_kernels.build.analytic import KINDS, AnalyticPrims
+    from travlab.drjit_kernels.build.instances import Group
 
     kids = [o for _, o in _children(group) if isinstance(o, mi.Shape)]
     meshes = [k for k in kids if k.is_mesh()]
@@ -174,7 +174,7 @@ def _group(group, skip_unsupported):
 
 def _instances(scene, instances, skip_unsupported):
     """(Instances or None, tables for global_ids, skipped instances) of ``scene``'s instances."""
-    from drjit_kernels.build.instances import Instances
+    from travlab.drjit_kernels.build.instances import Instances
 
     if not instances:
         return None, None, [], []
@@ -233,7 +233,7 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
     soup and the BVH build leaves them out (drjit_kernels.build(drop_nonfinite=True));
     Mitsuba keeps them, and neither intersector can hit them.
     """
-    from drjit_kernels.build.analytic import KINDS, AnalyticPrims
+    from travlab.drjit_kernels.build.analytic import KINDS, AnalyticPrims
 
     if not isinstance(scene, mi.Scene):
         scene = load_scene(scene)

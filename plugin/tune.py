@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 
-from drjit_kernels.config import CHOICES, TUNABLE, TraversalConfig
-from drjit_kernels.tuning import store
+from travlab.drjit_kernels.config import CHOICES, TUNABLE, TraversalConfig
+from travlab.drjit_kernels.tuning import store
 
 from .bench import bench_scene
 

@@ -1,7 +1,7 @@
 <!-- travlab example: the "traversal" integrator on a self-contained scene (no external files).
      Render it with
          travlab render scenes/example_traversal.xml --out ao.exr --png ao.png
-     or from Python (after `import plugin`): mi.render(mi.load_file("scenes/example_traversal.xml")).
+     or from Python (after `import travlab`): mi.render(mi.load_file("scenes/example_traversal.xml")).
      Every traversal flag (loop, postpone, int_minmax, triangle_test, ...) may be set here too. -->
 <scene version="3.0.0">
     <default name="spp" value="1"/>

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drjit_kernels.build.bvh import sah_cost
+from travlab.drjit_kernels.build.bvh import sah_cost
 
 
 def random_soup(n, seed=0, size=0.05):

@@ -38,7 +38,7 @@ def require_scenes() -> bool:
 
 def find_shared_scene(name: str):
     """The SceneRef of benchmark scene NAME from $TRAVLAB_SCENES; skips (or fails, if required) when absent."""
-    from scenes.search import find_scene, scene_dirs
+    from travlab.scenes.search import find_scene, scene_dirs
 
     ref = find_scene(name)
     if ref is not None:

@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import drjit as dr
-import drjit_kernels as dk
-from drjit_kernels.build.analytic import CYLINDER, DISK, SPHERE, AnalyticPrims
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build.analytic import CYLINDER, DISK, SPHERE, AnalyticPrims
 
 EPS32 = 2.0 ** -24
 ERR = 64.0

@@ -10,9 +10,9 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
-import plugin  # noqa: E402
-from plugin.bench import BenchOptions, bench_scene  # noqa: E402
-from scenes.search import SceneRef  # noqa: E402
+from travlab import plugin  # noqa: E402
+from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
+from travlab.scenes.search import SceneRef  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 

@@ -10,10 +10,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drjit_kernels.build import cache as build_cache
-from drjit_kernels.build import build
-from drjit_kernels.build.binned import build_sah
-from drjit_kernels.build.bvh import BVH, sah_cost
+from travlab.drjit_kernels.build import cache as build_cache
+from travlab.drjit_kernels.build import build
+from travlab.drjit_kernels.build.binned import build_sah
+from travlab.drjit_kernels.build.bvh import BVH, sah_cost
 from checks import check_tree, random_mesh, random_soup
 
 ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")

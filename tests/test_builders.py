@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import drjit_kernels as dk
-from drjit_kernels.build import cache as build_cache
-from drjit_kernels.build import BUILDERS, resolve_options
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build import cache as build_cache
+from travlab.drjit_kernels.build import BUILDERS, resolve_options
 from oracle import unexplained_mismatches
 from checks import check_any, check_clipped_tree, random_mesh, random_soup, rays, soup
 
@@ -131,9 +131,9 @@ def test_sah_ordering_on_random_scenes(seed):
 
 
 def scene_soup(ref):
-    import plugin
+    from travlab import plugin
     plugin.use_variant("llvm_ad_rgb")
-    from plugin.scene_triangles import scene_triangles
+    from travlab.plugin.scene_triangles import scene_triangles
     return scene_triangles(str(ref.xml_path))
 
 
@@ -195,9 +195,9 @@ def test_progress_reaches_the_total():
 
 def test_sbvh_agrees_with_mitsuba_on_sibenik(shared_scene):
     pytest.importorskip("mitsuba")
-    import plugin
+    from travlab import plugin
     plugin.use_variant("llvm_ad_rgb")
-    from plugin.bench import BenchOptions, bench_scene
+    from travlab.plugin.bench import BenchOptions, bench_scene
     rows = bench_scene(shared_scene("sibenik"),
                        BenchOptions(resolution=(128, 96), spp2=2, warmup=0, repeats=1, builder="sbvh"))
     assert rows

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from plugin.cli import main
+from travlab.plugin.cli import main
 
 
 def test_bench_json_schema(tmp_path):
@@ -72,7 +72,7 @@ def test_bad_arguments_exit_with_usage(argv, capsys):
 
 
 def test_main_job_defaults_to_the_paper_baseline_and_auto():
-    from plugin.cli import parser
+    from travlab.plugin.cli import parser
     args = parser().parse_args(["bench"])
     assert args.configs == "baseline,auto" and args.scenes == [] and args.builder == "sah"
 
@@ -84,9 +84,9 @@ def test_scenes_lists_builtin(capsys):
 
 @pytest.mark.slow
 def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
-    import drjit_kernels as dk
-    from drjit_kernels.config import ablation_specs
-    from drjit_kernels.tuning import auto_flags, tuning_file
+    from travlab import drjit_kernels as dk
+    from travlab.drjit_kernels.config import ablation_specs
+    from travlab.drjit_kernels.tuning import auto_flags, tuning_file
     specs = ablation_specs("kepler")
     assert specs[0] == "kepler" and "kepler:int_minmax=false" in specs
     assert all(dk.config.parse_config_spec(s) for s in specs)        # every row is valid
@@ -103,7 +103,7 @@ def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
 
 
 def test_failing_config_is_reported_and_the_rest_go_on(tmp_path, monkeypatch):
-    import plugin.bench as pb
+    import travlab.plugin.bench as pb
     real = pb.time_intersector
 
     def flaky(inter, batches, any_hit, opts):
@@ -122,7 +122,7 @@ def test_failing_config_is_reported_and_the_rest_go_on(tmp_path, monkeypatch):
 
 
 def test_interrupted_benchmark_keeps_completed_results(tmp_path, monkeypatch):
-    import plugin.bench as pb
+    import travlab.plugin.bench as pb
     real, calls = pb.bench_scene, []
 
     def interrupt_second(ref, opts, progress=None, rows=None):
@@ -146,7 +146,7 @@ def test_interrupted_benchmark_keeps_completed_results(tmp_path, monkeypatch):
 def test_results_are_on_disk_after_each_scene(tmp_path, monkeypatch):
     """A run killed in its second scene (here: SystemExit, which nothing catches) has the
     first scene's rows in the JSON file already, marked partial."""
-    import plugin.bench as pb
+    import travlab.plugin.bench as pb
     real, calls = pb.bench_scene, []
 
     def die_second(ref, opts, progress=None, rows=None):

@@ -10,10 +10,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import drjit_kernels as dk
-from drjit_kernels.build.bvh import BVH
-from drjit_kernels.build.sah import surface_area
-from drjit_kernels.build.collapse_wide import EMPTY, INNER, LEAF, WideBVH, collapse_to_wide
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build.bvh import BVH
+from travlab.drjit_kernels.build.sah import surface_area
+from travlab.drjit_kernels.build.collapse_wide import EMPTY, INNER, LEAF, WideBVH, collapse_to_wide
 from checks import random_soup
 
 
@@ -376,9 +376,9 @@ def test_deep_chain_does_not_recurse():
 
 @functools.lru_cache(None)
 def _scene(path):
-    import plugin
+    from travlab import plugin
     plugin.use_variant("llvm_ad_rgb")
-    from plugin.scene_triangles import scene_triangles
+    from travlab.plugin.scene_triangles import scene_triangles
     s = scene_triangles(path)
     return s.vertices, s.faces
 

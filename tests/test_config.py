@@ -2,8 +2,8 @@
 
 import pytest
 
-import drjit_kernels as dk
-from drjit_kernels.config import CHOICES, FIELDS, PRESETS, parse_config_spec
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, parse_config_spec
 
 
 @pytest.mark.parametrize("flag,value,message", [

@@ -16,15 +16,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 CHECK = textwrap.dedent("""
     import sys
-    sys.path.insert(0, sys.argv[1])
+    sys.path.insert(0, sys.argv[1] + "/src")    # the copy's travlab (an editable install's comes last)
     import drjit as dr, numpy as np
     import mitsuba as mi
     mi.set_variant("llvm_ad_rgb")
-    import drjit_kernels as dk
-    import plugin
-    from drjit_kernels.config import CHOICES, TUNABLE, ablation_specs, parse_config_spec
-    from plugin.cli import parser
-    from plugin.integrator import PROPERTIES, parse_properties
+    from travlab import drjit_kernels as dk
+    from travlab import plugin
+    from travlab.drjit_kernels.config import CHOICES, TUNABLE, ablation_specs, parse_config_spec
+    from travlab.plugin.cli import parser
+    from travlab.plugin.integrator import PROPERTIES, parse_properties
     assert dk.__file__.startswith(sys.argv[1]), dk.__file__
     cfg = parse_config_spec("baseline:child_order=fixed")
     assert cfg.child_order == "fixed" and CHOICES["child_order"] == ("nearest", "fixed")
@@ -73,8 +73,9 @@ def test_the_flag_diff_touches_two_places():
 
 def test_the_flag_diff_gives_a_working_flag(tmp_path):
     copy = tmp_path / "travlab"
-    for name in ("drjit_kernels", "plugin", "scenes"):
+    for name in ("drjit_kernels", "plugin", "scenes", "src"):
         shutil.copytree(REPO / name, copy / name, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(REPO / "pyproject.toml", copy)
     (tmp_path / "flag.diff").write_text(flag_diff())
     subprocess.run(["git", "apply", str(tmp_path / "flag.diff")], cwd=copy, check=True)
     out = subprocess.run([sys.executable, "-c", CHECK, str(copy)], capture_output=True, text=True,

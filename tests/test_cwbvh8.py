@@ -6,8 +6,8 @@ test_mitsuba_agreement.py (Mitsuba)."""
 import numpy as np
 import pytest
 
-import drjit_kernels as dk
-from drjit_kernels.layout.cwbvh8 import dequantise, octant_signs, pack_arrays
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.layout.cwbvh8 import dequantise, octant_signs, pack_arrays
 
 from checks import soup
 
@@ -127,8 +127,8 @@ def test_slots_follow_the_octants():
 
 
 def test_memory_per_triangle_below_bvh2(shared_scene):
-    import plugin
-    from plugin.scene_triangles import scene_triangles
+    from travlab import plugin
+    from travlab.plugin.scene_triangles import scene_triangles
     plugin.use_variant("llvm_ad_rgb")
     soup_ = scene_triangles(str(shared_scene("sibenik").xml_path))
     bvh = dk.build(soup_.vertices, soup_.faces)

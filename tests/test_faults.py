@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import drjit_kernels as dk
-from drjit_kernels import memory
-from drjit_kernels.build import cache as build_cache
-from drjit_kernels.build import BUILDERS, resolve_options
-from drjit_kernels.layout.bvh2 import pack_arrays
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels import memory
+from travlab.drjit_kernels.build import cache as build_cache
+from travlab.drjit_kernels.build import BUILDERS, resolve_options
+from travlab.drjit_kernels.layout.bvh2 import pack_arrays
 
 REPO = Path(__file__).resolve().parents[1]
 ARRAYS = ("lo", "hi", "left", "right", "first", "count", "prim_index")
@@ -54,8 +54,8 @@ WRITER = textwrap.dedent("""
     import numpy as np
     sys.path.insert(0, sys.argv[1])
     warnings.simplefilter("error")                 # a warning about an unusable file fails
-    from drjit_kernels.build import cache as build_cache
-    from drjit_kernels.build import build, resolve_options, validate_mesh
+    from travlab.drjit_kernels.build import cache as build_cache
+    from travlab.drjit_kernels.build import build, resolve_options, validate_mesh
     from test_faults import digest, soup
     go, me = Path(sys.argv[2]), Path(sys.argv[3])
     v, f = soup(20000, seed=7)
@@ -258,7 +258,7 @@ def test_estimates_cover_the_measured_peaks(builder, n):
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
-    from plugin.atomic_file import atomic_path, write_json
+    from travlab.plugin.atomic_file import atomic_path, write_json
     path = tmp_path / "r.json"
     write_json(path, {"runs": [1]})
     with pytest.raises(ValueError):

@@ -11,8 +11,8 @@ import gc
 import numpy as np
 import pytest
 
-from scenes import forest, procedural
-from scenes.search import resolve
+from travlab.scenes import forest, procedural
+from travlab.scenes.search import resolve
 
 SMALL = 2_000_000
 
@@ -23,8 +23,8 @@ def forget_scenes():
     Dr.Jit's registry, and every later symbolic call on shapes (Mitsuba's ray_intersect in
     other tests) would trace a callable for each of its thousands of instances."""
     yield
-    import plugin.bench
-    plugin.bench.clear_cache()
+    from travlab.plugin import bench
+    bench.clear_cache()
     gc.collect()
 
 
@@ -63,7 +63,7 @@ def test_generation_is_deterministic_and_complete(tmp_path):
 
 
 def test_mitsuba_loads_it_as_instances():
-    import plugin
+    from travlab import plugin
     mi = pytest.importorskip("mitsuba")
     plugin.use_variant("llvm_ad_rgb")
     ref = resolve("forest:2M")
@@ -71,7 +71,7 @@ def test_mitsuba_loads_it_as_instances():
     kinds = [s.class_name() for s in scene.shapes()]
     n = json.loads((ref.xml_path.parent / "scene.json").read_text())["instances"]
     assert kinds.count("Instance") == n and len(kinds) == n + 1
-    from plugin.scene_triangles import scene_triangles
+    from travlab.plugin.scene_triangles import scene_triangles
     soup = scene_triangles(scene)
     assert soup.n_triangles + soup.n_instanced == ref.triangles
     assert len(soup.instances.groups) == 5
@@ -79,8 +79,8 @@ def test_mitsuba_loads_it_as_instances():
 
 @pytest.mark.slow
 def test_bench_agrees_with_mitsuba_on_the_forest():
-    from plugin.bench import BenchOptions, bench_scene
-    import plugin
+    from travlab.plugin.bench import BenchOptions, bench_scene
+    from travlab import plugin
     plugin.use_variant("llvm_ad_rgb")
     rows = bench_scene(resolve("forest:2M"), BenchOptions(spp2=4, warmup=0, repeats=1, resolution=(160, 120),
                                                           configs=("baseline", "baseline:layout=cwbvh8")))

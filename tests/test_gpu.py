@@ -20,8 +20,8 @@ TRACE = textwrap.dedent("""
     import numpy as np
     import mitsuba as mi
     mi.set_variant(sys.argv[1])
-    import plugin, drjit_kernels as dk
-    from drjit_kernels.config import parse_config_spec
+    from travlab import plugin, drjit_kernels as dk
+    from travlab.drjit_kernels.config import parse_config_spec
     from checks import rays, soup
     v, f = soup(3, m=2000)
     o, d = rays(3, 20000, v)
@@ -48,7 +48,7 @@ def _cuda_available() -> bool:
 def test_cuda_hits_equal_llvm_hits(tmp_path):
     if not _cuda_available():
         pytest.skip("no CUDA device with Mitsuba's cuda_ad_rgb variant here (run on a GPU machine)")
-    env_path = f"{REPO}:{REPO / 'tests'}"
+    env_path = f"{REPO / 'src'}:{REPO}:{REPO / 'tests'}"
     results = {}
     for variant in ("llvm_ad_rgb", "cuda_ad_rgb"):
         out = tmp_path / f"{variant}.npz"

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-import drjit_kernels as dk
-from drjit_kernels.trace import resolve_test
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.trace import resolve_test
 from oracle import Crossings, any_hit_failures, closest_hit_failures
 
 N_RAYS = 1024     # fixed, so that every example reuses the same compiled kernels

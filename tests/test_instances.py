@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import drjit as dr
-import drjit_kernels as dk
-from drjit_kernels.build.instances import Group, Instances
-from drjit_kernels.trace import resolve_test
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build.instances import Group, Instances
+from travlab.drjit_kernels.trace import resolve_test
 
 from checks import random_soup
 from oracle import NO_HIT, Crossings, closest_hit_failures

@@ -12,9 +12,9 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
-import plugin  # noqa: E402
-from plugin.bench import BenchOptions, bench_scene  # noqa: E402
-from scenes.search import SceneRef  # noqa: E402
+from travlab import plugin  # noqa: E402
+from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
+from travlab.scenes.search import SceneRef  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -25,8 +25,8 @@ def forget_scenes():
     Dr.Jit's registry, and every later symbolic call on shapes (Mitsuba's ray_intersect in
     other tests) would trace a callable for each of its thousands of instances."""
     yield
-    import plugin.bench
-    plugin.bench.clear_cache()
+    from travlab.plugin import bench
+    bench.clear_cache()
     gc.collect()
 
 CONFIGS = ("baseline", "baseline:triangle_test=moller_trumbore", "baseline:layout=cwbvh8:int_minmax=true",

@@ -9,8 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import drjit as dr
-import drjit_kernels as dk
-from drjit_kernels.kernels.ray_box import intersect_children, inverse_direction
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.kernels.ray_box import intersect_children, inverse_direction
 
 coord = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.sampled_from([0.0, -0.0, 1.0, -1.0]))
 direction = st.one_of(st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=True),

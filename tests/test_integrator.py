@@ -9,8 +9,8 @@ import pytest
 
 mi.set_variant("llvm_ad_rgb")
 
-import plugin  # noqa: E402  (registers "traversal" for the variant)
-from plugin import cli, image_io, integrator  # noqa: E402
+from travlab import plugin  # noqa: E402  (registers "traversal" for the variant)
+from travlab.plugin import cli, image_io, integrator  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "scenes" / "example_traversal.xml"
@@ -191,7 +191,7 @@ def test_diffuse_image_is_obscurance_of_closest_hits():
 
 
 def test_bvh_is_built_once_per_scene():
-    from plugin import pipeline
+    from travlab.plugin import pipeline
     scene = small_scene()
     pipeline.clear_cache()
     render(scene, rays="ao", samples=2)
@@ -340,8 +340,8 @@ def test_layout_property_renders_cwbvh8_like_bvh2():
 def test_heatmap_labels_fit_at_any_size(size):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from plugin.image_io import heatmap_figure
-    from plugin.render_cli import HEATMAP_LABEL
+    from travlab.plugin.image_io import heatmap_figure
+    from travlab.plugin.render_cli import HEATMAP_LABEL
     w, h = size
     fig, *_ = heatmap_figure(np.random.default_rng(0).random((h, w)) * 50, HEATMAP_LABEL, "sibenik ao")
     canvas = FigureCanvasAgg(fig)
@@ -353,7 +353,7 @@ def test_heatmap_labels_fit_at_any_size(size):
 
 
 def test_example_scene_loads_from_any_directory(tmp_path, monkeypatch):
-    import scenes
+    from travlab import scenes
     monkeypatch.chdir(tmp_path)
     scene = mi.load_file(str(scenes.EXAMPLE), resx=16, resy=12)
     assert type(scene.integrator()).__name__ == "TraversalIntegrator"

@@ -6,7 +6,7 @@ import itertools
 import numpy as np
 import pytest
 
-import drjit_kernels as dk
+from travlab import drjit_kernels as dk
 from checks import rays, soup
 from oracle import EDGE, brute_force, unexplained_mismatches
 
@@ -169,7 +169,7 @@ def test_layout_mismatch_and_inapplicable_flags_are_errors():
 
 def _kernel_ir(acc, rays, cfg, stats=False):
     import drjit as dr
-    from drjit_kernels.trace import launch, prepare_rays
+    from travlab.drjit_kernels.trace import launch, prepare_rays
     p = prepare_rays(rays)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
         dr.kernel_history()

@@ -5,8 +5,8 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
-import plugin  # noqa: E402
-from plugin.bench import BenchOptions, bench_scene  # noqa: E402
+from travlab import plugin  # noqa: E402
+from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -51,7 +51,7 @@ def test_schema_fields(shared_scene):
 def test_every_flag_value_agrees_with_mitsuba_and_baseline(shared_scene):
     """Each single-flag change of the baseline and of kepler, plus persistent/texture
     combinations: the same hits as Mitsuba and as the baseline, on sibenik."""
-    from drjit_kernels.config import ablation_specs
+    from travlab.drjit_kernels.config import ablation_specs
     specs = list(dict.fromkeys(ablation_specs("baseline") + ablation_specs("kepler") + [
         "kepler:persistent=true:node_fetch=texture:triangle_fetch=texture",
         "baseline:loop=if_if:persistent=true:triangle_test=watertight:int_minmax=true",

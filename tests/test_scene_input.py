@@ -5,10 +5,10 @@ import pytest
 
 mi = pytest.importorskip("mitsuba")
 
-import plugin  # noqa: E402
-from plugin.bench import BenchOptions, bench_scene  # noqa: E402
-from plugin.scene_triangles import SceneError, load_scene, scene_triangles  # noqa: E402
-from scenes.search import SceneRef  # noqa: E402
+from travlab import plugin  # noqa: E402
+from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
+from travlab.plugin.scene_triangles import SceneError, load_scene, scene_triangles  # noqa: E402
+from travlab.scenes.search import SceneRef  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -183,7 +183,7 @@ def test_nonfinite_triangles_dropped_render_like_mitsuba():
     sensor = {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 5], [0, 0, 0], [0, 1, 0]),
               "film": {"type": "hdrfilm", "width": 16, "height": 12}}
     scene = mi.load_dict({"type": "scene", "bad": _mesh_with_nan(), "sensor": sensor})
-    from plugin.pipeline import prepared_scene
+    from travlab.plugin.pipeline import prepared_scene
     with pytest.raises(SceneError, match="drop-nonfinite"):
         prepared_scene(scene)
     props = {"type": "traversal", "rays": "primary", "drop_nonfinite": True}

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenes
-from scenes import procedural
-from scenes.search import SceneError, find_scene, list_scenes, parse_size, resolve
+from travlab import scenes
+from travlab.scenes import procedural
+from travlab.scenes.search import SceneError, find_scene, list_scenes, parse_size, resolve
 
 MINI_XML = '<scene version="3.0.0"><shape type="sphere"/></scene>\n'
 

@@ -26,9 +26,14 @@ from pathlib import Path
 def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        path = os.pathsep.join(p for p in (str(tree.resolve()), os.environ.get("PYTHONPATH", "")) if p)
+        path = os.pathsep.join(p for p in (str(tree.resolve()), str(tree.resolve() / "src"),
+                                            os.environ.get("PYTHONPATH", "")) if p)
         env = {**os.environ, "PYTHONPATH": path, "TRAVLAB_CACHE": str(cache)}
-        cmd = [sys.executable, "-c", "import sys; from plugin.cli import main; sys.exit(main())",
+        # the old entry point, which trees from before the travlab namespace have too (later
+        # ones load their own travlab from it: tree/src comes before an editable install's)
+        boot = ("import sys, warnings; warnings.simplefilter('ignore', DeprecationWarning); "
+                "from plugin.cli import main; sys.exit(main())")
+        cmd = [sys.executable, "-c", boot,
                "bench", *bench_args, "--json", str(out)]
         subprocess.run(cmd, env=env, check=True, cwd=tmp)
         return json.loads(out.read_text())

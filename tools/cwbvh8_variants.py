@@ -23,15 +23,15 @@ from pathlib import Path
 
 import drjit as dr
 
-import plugin
-from drjit_kernels.backend import backend
-from drjit_kernels.layout.cwbvh8 import WIDTH
-from drjit_kernels.precision import CONSERVATIVE_BOX_TESTS
-from drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
-from drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
-from plugin.bench import BenchOptions, bench_scene, prepare_scene
-from plugin.progress import BenchProgress
-from plugin.report import print_table, result_document
+from travlab import plugin
+from travlab.drjit_kernels.backend import backend
+from travlab.drjit_kernels.layout.cwbvh8 import WIDTH
+from travlab.drjit_kernels.precision import CONSERVATIVE_BOX_TESTS
+from travlab.drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
+from travlab.drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
+from travlab.plugin.bench import BenchOptions, bench_scene, prepare_scene
+from travlab.plugin.progress import BenchProgress
+from travlab.plugin.report import print_table, result_document
 
 WIDE = "baseline:layout=cwbvh8:int_minmax=true"
 
@@ -128,8 +128,8 @@ VARIANTS = [
 
 
 def kernel_ptx(setup, spec, ray_type):
-    from drjit_kernels.config import parse_config_spec
-    from drjit_kernels.trace import launch, prepare_rays
+    from travlab.drjit_kernels.config import parse_config_spec
+    from travlab.drjit_kernels.trace import launch, prepare_rays
     cfg = parse_config_spec(spec)
     p = prepare_rays(setup.sets[ray_type][0])
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
@@ -173,10 +173,10 @@ def main(argv=None):
     variant = plugin.use_variant(args.variant)
     import dataclasses
 
-    import drjit_kernels as dk
-    from drjit_kernels.config import parse_config_spec
+    from travlab import drjit_kernels as dk
+    from travlab.drjit_kernels.config import parse_config_spec
     from rich.console import Console
-    from scenes.search import resolve
+    from travlab.scenes.search import resolve
     out = Path(args.out)
     (out / "ptx").mkdir(parents=True, exist_ok=True)
     cuda = variant.startswith("cuda")
@@ -196,8 +196,8 @@ def main(argv=None):
                         setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
                         setup.accels.clear()
                     if collapse_options:
-                        from drjit_kernels.build.collapse_wide import collapse_to_wide
-                        from drjit_kernels.layout.cwbvh8 import pack_cwbvh8
+                        from travlab.drjit_kernels.build.collapse_wide import collapse_to_wide
+                        from travlab.drjit_kernels.layout.cwbvh8 import pack_cwbvh8
                         soup = setup.soup
                         wide = collapse_to_wide(setup.bvh, vertices=soup.vertices, faces=soup.faces,
                                                 **collapse_options)

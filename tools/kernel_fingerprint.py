@@ -19,9 +19,23 @@ import sys
 import numpy as np
 
 
+def _dk():
+    """The engine of the tree on PYTHONPATH by its old name (which commits from before the
+    travlab namespace have, and which later ones keep as an alias of their own
+    travlab.drjit_kernels), else the installed travlab's."""
+    import warnings
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import drjit_kernels
+    except ImportError:
+        from travlab import drjit_kernels
+    return drjit_kernels
+
+
 def combos():
     """Every valid TraversalConfig that differs from the default in the kernel flags."""
-    import drjit_kernels as dk
+    dk = _dk()
     space = {
         "layout": ("bvh2", "cwbvh8"),
         "loop": ("while_while", "if_if"),
@@ -45,7 +59,7 @@ def fingerprint(variant: str) -> dict:
     import drjit as dr
     import mitsuba as mi
     mi.set_variant(variant)
-    import drjit_kernels as dk
+    dk = _dk()
     dk.set_backend("cuda" if variant.startswith("cuda") else "llvm")
     rng = np.random.default_rng(7)
     centres = rng.random((400, 3)) * 10

@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drjit_kernels.build import BUILDERS  # noqa: E402
-from drjit_kernels.layout.bvh2 import pack_arrays  # noqa: E402
+from travlab.drjit_kernels.build import BUILDERS  # noqa: E402
+from travlab.drjit_kernels.layout.bvh2 import pack_arrays  # noqa: E402
 
 
 def soup(n, seed=0, size=0.05):
@@ -34,7 +34,7 @@ def soup(n, seed=0, size=0.05):
 def scene_mesh(xml):
     import mitsuba as mi
     mi.set_variant("llvm_ad_rgb")
-    from plugin.scene_triangles import scene_triangles
+    from travlab.plugin.scene_triangles import scene_triangles
     s = scene_triangles(str(xml))
     return s.vertices, s.faces
 
