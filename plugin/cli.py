@@ -168,7 +168,8 @@ def cmd_tune(args, console):
     with BenchProgress(console) as progress:
         flags, best, rows, path = run_tune(refs, opts, variant, progress,
                                            log=lambda m: console.print(m, highlight=False))
-    changed = {k: v for k, v in flags.items() if v != getattr(__import__("drjit_kernels").TraversalConfig(), k)}
+    from travlab.drjit_kernels import TraversalConfig
+    changed = {k: v for k, v in flags.items() if v != getattr(TraversalConfig(), k)}
     console.print(f"best: baseline{''.join(f':{k}={v}' for k, v in changed.items())} "
                   f"({best:.2f} MRays/s geometric mean); stored for 'auto' in {path}")
     if args.json:
