@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from travlab.drjit_kernels.build.analytic import SPHERE, AnalyticPrims
 from travlab.drjit_kernels.build.bvh import sah_cost
 
 
@@ -173,3 +174,53 @@ def check_any(builder, bvh, vertices, faces, **kw):
         check_clipped_tree(bvh, vertices, faces, **kw)
     else:
         check_tree(bvh, vertices, faces, **kw)
+
+
+def check_bench_agreement(rows, configs, min_hits=1000, share=0.9999):
+    """Bench rows of every config in ``configs``, none failed, each with more than
+    ``min_hits`` hits and at least ``share`` of its rays agreeing with Mitsuba's on hit or
+    miss, and of the rays both hit on the primitive (not for AO, which has no ids)."""
+    assert {r["config"] for r in rows} == set(configs)
+    for row in rows:
+        assert "error" not in row, row
+        assert row["hits"] > min_hits, row
+        assert row["hit_agreement"] >= share, (row["config"], row["ray_type"], row["hit_agreement"])
+        if row["ray_type"] != "ao":
+            assert row["triangle_agreement"] >= share, (row["config"], row["ray_type"], row["triangle_agreement"])
+
+
+def integrator_images(scene, rays, **props):
+    """(travlab's, Mitsuba intersector's) images of the traversal integrator on ``scene``:
+    the same rays traced by both."""
+    import mitsuba as mi
+    props = {"type": "traversal", "rays": rays, "samples": 4, "ao_radius": 1.0, **props}
+    ours = np.array(mi.render(scene, integrator=mi.load_dict(props), spp=1))
+    ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True}), spp=1))
+    return ours, ref
+
+
+def check_same_image(ours, ref, rays):
+    """The same pixels hit, the same primitives (99.9%) and the same shading to Mitsuba's
+    own precision: its float32 cylinders and spheres put t off by up to 5e-5 (relative),
+    which moves the normals (travlab's are the float64 oracle's)."""
+    assert np.array_equal(ours[..., 4] >= 0, ref[..., 4] >= 0)
+    assert np.mean(ours[..., 4] == ref[..., 4]) >= 0.999
+    diff = np.abs(ours[..., 0] - ref[..., 0])
+    assert np.mean(diff <= 1e-4) >= 0.99 and diff.max() <= 1e-2, (rays, np.mean(diff <= 1e-4), diff.max())
+
+
+def random_prims(rng, n, offset, scale, anisotropic):
+    kind = rng.integers(1, 4, n)
+    m = np.zeros((n, 3, 4))
+    for i in range(n):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        q *= np.sign(np.diag(r))
+        s = scale * np.exp(rng.uniform(np.log(0.05), np.log(1.0), 3))
+        if not anisotropic or kind[i] == SPHERE:
+            s[:] = s[0]
+        lin = q * s[None, :]
+        if anisotropic and kind[i] != SPHERE and rng.random() < 0.3:
+            lin = lin @ (np.eye(3) + np.triu(rng.normal(0, 0.5, (3, 3)), 1))      # shear
+        m[i, :, :3] = lin
+        m[i, :, 3] = offset + rng.uniform(-2, 2, 3) * scale
+    return AnalyticPrims(kind, m)

@@ -57,6 +57,19 @@ def shared_scene():
     return find_shared_scene
 
 
+@pytest.fixture
+def forget_scenes():
+    """Drop the prepared scenes after a test of large instanced scenes: a live Mitsuba
+    scene's shapes stay in Dr.Jit's registry, and every later symbolic call on shapes
+    (Mitsuba's ray_intersect in other tests) would trace a callable for each of its
+    thousands of instances."""
+    yield
+    import gc
+    from travlab.plugin import bench
+    bench.clear_cache()
+    gc.collect()
+
+
 def pytest_collection_modifyitems(config, items):
     """Tests that take the shared_scene fixture are marked needs_scenes."""
     for item in items:

@@ -15,6 +15,9 @@ import drjit as dr
 from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.build.analytic import CYLINDER, DISK, SPHERE, AnalyticPrims
 
+from checks import random_prims
+from oracle import AnalyticOracle
+
 EPS32 = 2.0 ** -24
 ERR = 64.0
 N_RAYS = 1024
@@ -26,115 +29,7 @@ CONFIGS += [dk.TraversalConfig(postpone=2, int_minmax=True, persistent=True),
             dk.TraversalConfig(layout="cwbvh8", int_minmax=True, persistent=True)]
 
 
-# --- the float64 oracle ------------------------------------------------------------------------------
-
-
-class AnalyticOracle:
-    """Every ray against every primitive in float64, with the uncertainty of a float32 kernel.
-
-    In object space (where each shape is a unit one) a float32 kernel knows the ray to
-    ``pos = ERR * EPS32 * (|o'| + 1) * cond(L)`` (the map into object space, cond its
-    condition number). A crossing is ``robust`` when it is clear of tangency (1 - |f|^2 >
-    4 pos, f the closest approach), of rims (disk radius, cylinder ends) and of tmin / tmax
-    by more than that, so a correct kernel must find it; a kernel may report a primitive
-    only where the ray comes within that uncertainty of it (``near``)."""
-
-    def __init__(self, prims: AnalyticPrims, o, d, tmin, tmax):
-        o = np.asarray(o, F32).astype(np.float64)
-        d = np.asarray(d, F32).astype(np.float64)
-        inv = prims.inverse_linear()
-        T = prims.translation
-        oo = np.einsum("kij,rkj->rki", inv, o[:, None, :] - T[None])          # (R, K, 3)
-        dd = np.einsum("kij,rj->rki", inv, d)
-        with np.errstate(all="ignore"):
-            cond = np.linalg.cond(prims.linear)
-            pos = ERR * EPS32 * (np.abs(oo).max(-1) + 1.0) * cond[None]
-            kind = prims.kind[None]
-            zs = (kind == SPHERE).astype(np.float64)
-            a = dd[..., 0] ** 2 + dd[..., 1] ** 2 + zs * dd[..., 2] ** 2
-            b = -(oo[..., 0] * dd[..., 0] + oo[..., 1] * dd[..., 1] + zs * oo[..., 2] * dd[..., 2]) / a
-            f = oo + b[..., None] * dd
-            disc = 1.0 - (f[..., 0] ** 2 + f[..., 1] ** 2 + zs * f[..., 2] ** 2)
-            h = np.sqrt(np.maximum(disc, 0.0) / a)
-            roots = np.stack([b - h, b + h], -1)
-            z = oo[..., 2:3] + roots * dd[..., 2:3]
-            dn = np.sqrt(a)[..., None]
-            dt = pos[..., None] / (dn * np.sqrt(np.maximum(disc, 1e-300))[..., None])  # root sensitivity
-            zpos = pos[..., None] + np.abs(dd[..., 2:3]) * dt
-            in_z = (kind[..., None] == SPHERE) | ((z >= 0) & (z <= 1))
-            rim = np.where(kind[..., None] == SPHERE, np.inf, np.minimum(z, 1 - z))
-            robust_root = (disc[..., None] > 4 * pos[..., None]) & (rim > zpos)
-            near_root = (disc[..., None] > -4 * pos[..., None]) & (rim > -zpos)
-            # disk: the plane z = 0
-            td = -oo[..., 2] / dd[..., 2]
-            px = oo[..., 0] + td * dd[..., 0]
-            py = oo[..., 1] + td * dd[..., 1]
-            r2 = px ** 2 + py ** 2
-            cosd = np.abs(dd[..., 2]) / np.linalg.norm(dd, axis=-1)
-            dtd = pos / (np.linalg.norm(dd, axis=-1) * cosd)
-            rpos = pos / cosd
-            disk = kind[..., None] == DISK
-            roots = np.where(disk, td[..., None], roots)
-            dt = np.broadcast_to(np.where(disk, dtd[..., None], dt), roots.shape).copy()
-            in_z = np.where(disk, r2[..., None] <= 1, in_z & (disc[..., None] >= 0))
-            robust_root = np.where(disk, ((1 - np.sqrt(r2)) > 2 * rpos)[..., None] & (cosd > 1e-3)[..., None],
-                                   robust_root)
-            near_root = np.where(disk, ((1 - np.sqrt(r2)) > -2 * rpos)[..., None], near_root)
-            if_disk_one = disk & (np.arange(2) == 1)                     # a disk has one root
-            in_z &= ~if_disk_one
-            robust_root &= ~if_disk_one
-            near_root &= ~if_disk_one
-            tmin, tmax = (np.broadcast_to(np.asarray(x, np.float64), (len(o),))[:, None, None] for x in (tmin, tmax))
-            ok = np.isfinite(prims.inverse_linear()).all(axis=(1, 2))[None, :, None]
-            in_range = (roots > tmin) & (roots < tmax)
-            self.roots, self.dt = roots, dt
-            self.valid = in_z & in_range & ok                              # float64 crossings
-            clear = (roots > tmin + dt) & (roots < tmax - dt)
-            self.robust = self.valid & robust_root & clear & ok
-            self.near = near_root & (roots > tmin - dt) & (roots < tmax + dt) & ok
-            # the first float64 crossing of each (ray, prim), and whether it is robust and
-            # clear of the second (a ray near tmin may take either root)
-            first = np.where(self.valid[..., 0], 0, 1)
-            self.t = np.where(self.valid.any(-1), np.take_along_axis(roots, first[..., None], -1)[..., 0], np.inf)
-            firm = np.take_along_axis(self.robust, first[..., None], -1)[..., 0]
-            ambiguous = (np.abs(roots[..., 0] - tmin[..., 0]) <= dt[..., 0]) & ~disk[..., 0]
-            self.firm = firm & ~ambiguous
-            tdt = np.take_along_axis(dt, first[..., None], -1)[..., 0]
-            self.closest_bound = np.where(self.firm, self.t + tdt, np.inf).min(axis=1)
-
-    def failures(self, hit, prim, t, n_triangles=0):
-        hit = np.asarray(hit, bool)
-        k = np.asarray(prim, np.int64) - n_triangles
-        out = {"missed": np.flatnonzero(~hit & np.isfinite(self.closest_bound))}
-        r = np.flatnonzero(hit)
-        kk, tk = k[r], np.asarray(t, np.float64)[r]
-        inside = (kk >= 0) & (kk < self.roots.shape[1])
-        kk = np.where(inside, kk, 0)
-        close = (np.abs(self.roots[r, kk] - tk[:, None]) <= self.dt[r, kk] + 1e-6 * np.abs(tk[:, None])) \
-            & self.near[r, kk]
-        out["not_a_hit"] = r[~(inside & close.any(-1))]
-        out["not_closest"] = r[tk > self.closest_bound[r]]
-        return {key: v.tolist() for key, v in out.items() if len(v)}
-
-
 # --- scenes and rays -----------------------------------------------------------------------------
-
-
-def random_prims(rng, n, offset, scale, anisotropic):
-    kind = rng.integers(1, 4, n)
-    m = np.zeros((n, 3, 4))
-    for i in range(n):
-        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-        q *= np.sign(np.diag(r))
-        s = scale * np.exp(rng.uniform(np.log(0.05), np.log(1.0), 3))
-        if not anisotropic or kind[i] == SPHERE:
-            s[:] = s[0]
-        lin = q * s[None, :]
-        if anisotropic and kind[i] != SPHERE and rng.random() < 0.3:
-            lin = lin @ (np.eye(3) + np.triu(rng.normal(0, 0.5, (3, 3)), 1))      # shear
-        m[i, :, :3] = lin
-        m[i, :, 3] = offset + rng.uniform(-2, 2, 3) * scale
-    return AnalyticPrims(kind, m)
 
 
 def surface_points(rng, prims, k):

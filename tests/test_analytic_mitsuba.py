@@ -13,6 +13,7 @@ mi = pytest.importorskip("mitsuba")
 from travlab import plugin  # noqa: E402
 from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
 from travlab.scenes.search import SceneRef  # noqa: E402
+from checks import check_bench_agreement, check_same_image, integrator_images  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -68,14 +69,8 @@ def test_agreement_with_mitsuba(tmp_path, kinds, meshes):
     path = write_scene(tmp_path / "scene.xml", kinds, 150, len(kinds) + meshes, meshes)
     ref = SceneRef(name="-".join(kinds), xml_path=path, ao_radius=1.0, triangles=None, source="test")
     rows = bench_scene(ref, BenchOptions(spp2=4, warmup=0, repeats=1, configs=CONFIGS, stats=False))
-    assert {r["config"] for r in rows} == set(CONFIGS)
-    for row in rows:
-        assert "error" not in row, row
-        assert row["analytic_primitives"] == 150 + (1 if meshes else 0)
-        assert row["hits"] > 1000, row                 # enough hits for a meaningful comparison
-        assert row["hit_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["hit_agreement"])
-        if row["ray_type"] != "ao":
-            assert row["triangle_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["triangle_agreement"])
+    check_bench_agreement(rows, CONFIGS)
+    assert all(row["analytic_primitives"] == 150 + (1 if meshes else 0) for row in rows)
 
 
 @pytest.mark.parametrize("rays", ["primary", "ao", "diffuse"])
@@ -83,13 +78,5 @@ def test_integrator_renders_analytic_shapes_as_mitsuba(tmp_path, rays):
     """The traversal integrator on a scene of spheres, disks, cylinders and meshes: the same
     image with travlab's kernels as with Mitsuba's intersector on the same rays."""
     path = write_scene(tmp_path / "scene.xml", ("sphere", "disk", "cylinder"), 30, 7, True)
-    scene = mi.load_file(str(path))
-    props = {"type": "traversal", "rays": rays, "samples": 4, "ao_radius": 1.0}
-    ours = np.array(mi.render(scene, integrator=mi.load_dict(props), spp=1))
-    ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True}), spp=1))
-    assert np.array_equal(ours[..., 4] >= 0, ref[..., 4] >= 0)                    # same pixels hit
-    assert np.mean(ours[..., 4] == ref[..., 4]) >= 0.999                          # same primitives
-    # the same shading, to Mitsuba's own precision: its float32 cylinders and spheres put t off by
-    # up to 5e-5 (relative) here, which moves the normals (travlab's are the float64 oracle's)
-    diff = np.abs(ours[..., 0] - ref[..., 0])
-    assert np.mean(diff <= 1e-4) >= 0.99 and diff.max() <= 1e-2, (rays, np.mean(diff <= 1e-4), diff.max())
+    ours, ref = integrator_images(mi.load_file(str(path)), rays)
+    check_same_image(ours, ref, rays)

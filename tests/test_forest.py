@@ -6,26 +6,16 @@ from __future__ import annotations
 
 import json
 
-import gc
-
 import numpy as np
 import pytest
 
 from travlab.scenes import forest, procedural
 from travlab.scenes.search import resolve
+from checks import check_bench_agreement
 
 SMALL = 2_000_000
 
-
-@pytest.fixture(autouse=True)
-def forget_scenes():
-    """Drop the instanced scenes after each test: a live Mitsuba scene's shapes stay in
-    Dr.Jit's registry, and every later symbolic call on shapes (Mitsuba's ray_intersect in
-    other tests) would trace a callable for each of its thousands of instances."""
-    yield
-    from travlab.plugin import bench
-    bench.clear_cache()
-    gc.collect()
+pytestmark = pytest.mark.usefixtures("forget_scenes")
 
 
 @pytest.mark.parametrize("target", [SMALL, 120_000_000])
@@ -84,9 +74,6 @@ def test_bench_agrees_with_mitsuba_on_the_forest():
     plugin.use_variant("llvm_ad_rgb")
     rows = bench_scene(resolve("forest:2M"), BenchOptions(spp2=4, warmup=0, repeats=1, resolution=(160, 120),
                                                           configs=("baseline", "baseline:layout=cwbvh8")))
-    for row in rows:
-        assert row["instances"] >= 4850 and row["triangles"] + row["instanced_primitives"] >= 0.97 * SMALL
-        assert row["hits"] > 5000, row
-        assert row["hit_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["hit_agreement"])
-        if row["ray_type"] != "ao":
-            assert row["triangle_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["triangle_agreement"])
+    check_bench_agreement(rows, ("baseline", "baseline:layout=cwbvh8"), min_hits=5000)
+    assert all(row["instances"] >= 4850 and row["triangles"] + row["instanced_primitives"] >= 0.97 * SMALL
+               for row in rows)

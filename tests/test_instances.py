@@ -15,9 +15,8 @@ from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.build.instances import Group, Instances
 from travlab.drjit_kernels.trace import resolve_test
 
-from checks import random_soup
-from oracle import NO_HIT, Crossings, closest_hit_failures
-from test_analytic import AnalyticOracle, random_prims
+from checks import random_prims, random_soup
+from oracle import NO_HIT, AnalyticOracle, Crossings, closest_hit_failures
 
 F32 = np.float32
 CONFIGS = [dk.TraversalConfig(layout=layout, loop=loop, triangle_test=test)

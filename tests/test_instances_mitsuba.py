@@ -5,8 +5,6 @@ kernels find the same hits and primitives as Mitsuba's intersector (Embree's ins
 
 from __future__ import annotations
 
-import gc
-
 import numpy as np
 import pytest
 
@@ -15,19 +13,11 @@ mi = pytest.importorskip("mitsuba")
 from travlab import plugin  # noqa: E402
 from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
 from travlab.scenes.search import SceneRef  # noqa: E402
+from checks import check_bench_agreement, check_same_image, integrator_images  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
-
-@pytest.fixture(autouse=True)
-def forget_scenes():
-    """Drop the instanced scenes after each test: a live Mitsuba scene's shapes stay in
-    Dr.Jit's registry, and every later symbolic call on shapes (Mitsuba's ray_intersect in
-    other tests) would trace a callable for each of its thousands of instances."""
-    yield
-    from travlab.plugin import bench
-    bench.clear_cache()
-    gc.collect()
+pytestmark = pytest.mark.usefixtures("forget_scenes")
 
 CONFIGS = ("baseline", "baseline:triangle_test=moller_trumbore", "baseline:layout=cwbvh8:int_minmax=true",
            "baseline:layout=cwbvh8:triangle_test=watertight:loop=if_if", "baseline:loop=if_if:persistent=true")
@@ -85,26 +75,14 @@ def test_agreement_with_mitsuba_on_instanced_scenes(tmp_path):
     path = write_scene(tmp_path / "scene.xml", 120, 3)
     ref = SceneRef(name="instances", xml_path=path, ao_radius=1.0, triangles=None, source="test")
     rows = bench_scene(ref, BenchOptions(spp2=4, warmup=0, repeats=1, configs=CONFIGS, stats=False))
-    assert {r["config"] for r in rows} == set(CONFIGS)
-    for row in rows:
-        assert "error" not in row, row
-        assert row["instances"] == 120 and row["instanced_primitives"] == 60 * 14 + 30 * 3
-        assert row["hits"] > 1000, row
-        assert row["hit_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["hit_agreement"])
-        if row["ray_type"] != "ao":
-            assert row["triangle_agreement"] >= 0.9999, (row["config"], row["ray_type"], row["triangle_agreement"])
+    check_bench_agreement(rows, CONFIGS)
+    assert all(row["instances"] == 120 and row["instanced_primitives"] == 60 * 14 + 30 * 3 for row in rows)
 
 
 @pytest.mark.parametrize("rays", ["primary", "ao", "diffuse"])
 def test_integrator_renders_instances_as_mitsuba(tmp_path, rays):
     """The traversal integrator on an instanced scene: the same pixels hit, primitives and
     shading with travlab's kernels as with Mitsuba's intersector on the same rays."""
-    scene = mi.load_file(str(write_scene(tmp_path / "scene.xml", 24, 5)))
-    props = {"type": "traversal", "rays": rays, "samples": 4, "ao_radius": 1.0}
-    ours = np.array(mi.render(scene, integrator=mi.load_dict(props), spp=1))
-    ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True}), spp=1))
-    assert np.array_equal(ours[..., 4] >= 0, ref[..., 4] >= 0)
-    assert np.mean(ours[..., 4] == ref[..., 4]) >= 0.999
-    assert (ours[..., 4] >= 13).mean() > 0.05              # a fair share of the pixels show instances
-    diff = np.abs(ours[..., 0] - ref[..., 0])
-    assert np.mean(diff <= 1e-4) >= 0.99 and diff.max() <= 1e-2, (rays, np.mean(diff <= 1e-4), diff.max())
+    ours, ref = integrator_images(mi.load_file(str(write_scene(tmp_path / "scene.xml", 24, 5))), rays)
+    check_same_image(ours, ref, rays)
+    assert (ours[..., 4] >= 13).mean() > 0.05               # a fair share of the pixels show instances
