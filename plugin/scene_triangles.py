@@ -138,7 +138,7 @@ def _affine(matrix, what) -> np.ndarray:
     return m[:3]
 
 
-def _group(group, skip_unsupported):
+def _group(group):
     """(drjit_kernels Group, child offsets, unsupported children) of a Mitsuba shapegroup:
     its meshes' triangles then its analytic shapes, each child's first id in the group in
     Mitsuba's child order (``pi.shape_index``)."""
@@ -173,11 +173,12 @@ def _group(group, skip_unsupported):
 
 
 def _instances(scene, instances, skip_unsupported):
-    """(Instances or None, tables for global_ids, skipped instances) of ``scene``'s instances."""
+    """(Instances or None, their (Mitsuba instance, group index, to_world) rows, the instances
+    skipped, each group's child offsets, the Mitsuba groups kept) of ``scene``'s instances."""
     from travlab.drjit_kernels.build.instances import Instances
 
     if not instances:
-        return None, None, [], []
+        return None, None, [], [], {}
     groups = {o.id(): o for _, o in _children(scene) if isinstance(o, mi.Shape) and o.class_name() == "ShapeGroupPlugin"}
     order, made, skipped, group_offsets = {}, [], [], []
     rows = []
@@ -186,7 +187,7 @@ def _instances(scene, instances, skip_unsupported):
         if name not in groups:
             raise SceneError(f"{_shape_name(inst)} shows shapegroup '{name}', which the scene does not list")
         if name not in order:
-            g, offsets, others = _group(groups[name], skip_unsupported)
+            g, offsets, others = _group(groups[name])
             if others and not skip_unsupported:
                 raise SceneError(f"shapegroup '{name}' has {len(others)} shape(s) travlab cannot trace "
                                  f"({', '.join(_shape_name(o) for o in others[:5])}); pass skip_unsupported=True "
@@ -200,10 +201,10 @@ def _instances(scene, instances, skip_unsupported):
             continue
         rows.append((inst, index, _affine(mi.traverse(inst)["to_world"].matrix, _shape_name(inst))))
     if not rows:
-        return None, None, skipped, []
+        return None, None, skipped, [], {}
     inst = Instances(made, [r[1] for r in rows], np.stack([r[2] for r in rows]), [r[0].id() for r in rows])
-    inst.mitsuba_groups = {name: groups[name] for name, (_, _, bad) in order.items() if not bad}
-    return inst, rows, skipped, group_offsets
+    kept = {name: groups[name] for name, (_, _, bad) in order.items() if not bad}
+    return inst, rows, skipped, group_offsets, kept
 
 
 def _instance_tables(inst, rows, group_offsets, first_id):
@@ -295,12 +296,12 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
     table = np.full(max_id + 1, 0xFFFFFFFF, np.uint32)
     for sid, base in ids:
         table[sid] = base
-    inst, rows, skipped_inst, group_offsets = _instances(scene, instances, skip_unsupported)
+    inst, rows, skipped_inst, group_offsets, kept_groups = _instances(scene, instances, skip_unsupported)
     tables = _instance_tables(inst, rows, group_offsets, t_base + len(analytic)) if inst is not None else None
     others = others + skipped_inst
     if others:
         kept = {f"shape_{i}": m for i, m in enumerate(meshes + analytic + [r[0] for r in rows or []])}
-        kept.update({f"group_{name}": g for name, g in (inst.mitsuba_groups if inst is not None else {}).items()})
+        kept.update({f"group_{name}": g for name, g in kept_groups.items()})
         trace_scene = mi.load_dict({"type": "scene", **kept})
         # Registry ids belong to the shape objects, so the table stays valid.
     else:
