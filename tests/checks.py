@@ -63,6 +63,29 @@ def node_depths(bvh):
     return depth
 
 
+def leaf_owners(bvh, inner, leaves):
+    """Assert that the leaves' ranges tile prim_index and that each inner box is the union of
+    its children's; returns the leaf that owns each entry of prim_index."""
+    order = np.argsort(bvh.first[leaves], kind="stable")
+    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
+    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
+    assert counts.sum() == len(bvh.prim_index)
+    l, r = bvh.left[inner], bvh.right[inner]
+    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
+    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    return np.repeat(leaves[order], counts)
+
+
+def owned_bounds(n, owner, corners):
+    """(lo, hi) (n, 3) float32 per node: the bounds of the triangles (corners (k, 3, 3)) it
+    owns (inf, -inf where it owns none)."""
+    lo = np.full((n, 3), np.inf, np.float32)
+    hi = np.full((n, 3), -np.inf, np.float32)
+    np.minimum.at(lo, owner, corners.min(axis=1))
+    np.maximum.at(hi, owner, corners.max(axis=1))
+    return lo, hi
+
+
 def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
     """Assert every structural invariant of a built BVH over this mesh."""
     n = bvh.n_nodes
@@ -93,23 +116,11 @@ def check_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
     parents = np.concatenate([np.flatnonzero(inner)] * 2)
     assert np.array_equal(np.sort(children), np.arange(1, n))
     assert (children > parents).all()
-    # Leaf ranges tile prim_index.
-    order = np.argsort(bvh.first[leaves], kind="stable")
-    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
-    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
-    assert counts.sum() == len(bvh.prim_index)
-
-    # Boxes: inner = union of children; leaf = exact vertex bounds of its triangles.
-    l, r = bvh.left[inner], bvh.right[inner]
-    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
-    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    # Leaf ranges tile prim_index; inner boxes are the union of their children's.
+    owner = leaf_owners(bvh, inner, leaves)
+    # Leaf boxes: the exact vertex bounds of their triangles.
     if len(bvh.prim_index):
-        corners = v[f[bvh.prim_index]]
-        owner = np.repeat(leaves[order], counts)
-        llo = np.full((n, 3), np.inf, np.float32)
-        lhi = np.full((n, 3), -np.inf, np.float32)
-        np.minimum.at(llo, owner, corners.min(axis=1))
-        np.maximum.at(lhi, owner, corners.max(axis=1))
+        llo, lhi = owned_bounds(n, owner, v[f[bvh.prim_index]])
         assert np.array_equal(llo[leaves], bvh.lo[leaves])
         assert np.array_equal(lhi[leaves], bvh.hi[leaves])
     else:
@@ -146,23 +157,12 @@ def check_clipped_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
         assert (bvh.count[leaves] >= 1).all()
     children = np.concatenate([bvh.left[inner], bvh.right[inner]])
     assert np.array_equal(np.sort(children), np.arange(1, n))
-    order = np.argsort(bvh.first[leaves], kind="stable")
-    firsts, counts = bvh.first[leaves][order], bvh.count[leaves][order]
-    assert firsts[0] == 0 and np.array_equal(firsts[1:], np.cumsum(counts)[:-1])
-    assert counts.sum() == len(bvh.prim_index)
-
-    l, r = bvh.left[inner], bvh.right[inner]
-    assert np.array_equal(bvh.lo[inner], np.minimum(bvh.lo[l], bvh.lo[r]))
-    assert np.array_equal(bvh.hi[inner], np.maximum(bvh.hi[l], bvh.hi[r]))
+    owner = leaf_owners(bvh, inner, leaves)
     if len(bvh.prim_index):
         corners = v[f[bvh.prim_index]]
         tlo, thi = corners.min(axis=1), corners.max(axis=1)
-        owner = np.repeat(leaves[order], counts)
         assert (tlo <= bvh.hi[owner]).all() and (thi >= bvh.lo[owner]).all(), "a leaf box misses a triangle"
-        ulo = np.full((n, 3), np.inf, np.float32)
-        uhi = np.full((n, 3), -np.inf, np.float32)
-        np.minimum.at(ulo, owner, tlo)
-        np.maximum.at(uhi, owner, thi)
+        ulo, uhi = owned_bounds(n, owner, corners)
         assert (bvh.lo[leaves] >= ulo[leaves]).all() and (bvh.hi[leaves] <= uhi[leaves]).all()
     assert bvh.depth == node_depths(bvh).max() <= max_depth
     assert bvh.sah_cost == pytest.approx(sah_cost(bvh))
@@ -224,3 +224,24 @@ def random_prims(rng, n, offset, scale, anisotropic):
         m[i, :, :3] = lin
         m[i, :, 3] = offset + rng.uniform(-2, 2, 3) * scale
     return AnalyticPrims(kind, m)
+
+
+#: the room and the emitting sphere (Mitsuba's usual light) around the shapes of a test scene.
+ROOM_XML = ('<shape type="cube" id="room"><transform name="to_world"><scale value="5"/></transform>'
+            '<boolean name="flip_normals" value="true"/></shape>\n'
+            '<shape type="sphere" id="lamp"><point name="center" x="0" y="4" z="0"/><float name="radius" value="0.4"/>'
+            '<emitter type="area"><rgb name="radiance" value="5"/></emitter></shape>')
+
+
+def write_test_scene(path, shapes: str):
+    """A Mitsuba scene of ``shapes`` (XML) seen by a 128x96 camera from (4.5, 3.5, 4.5) under
+    a constant sky, written to ``path``."""
+    path.write_text(f"""<scene version="3.0.0">
+    <sensor type="perspective"><float name="fov" value="70"/>
+        <transform name="to_world"><lookat origin="4.5, 3.5, 4.5" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="128"/><integer name="height" value="96"/></film>
+    </sensor>
+    <emitter type="constant"/>
+    {shapes}
+</scene>""")
+    return path

@@ -13,7 +13,7 @@ mi = pytest.importorskip("mitsuba")
 from travlab import plugin  # noqa: E402
 from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
 from travlab.scenes.search import SceneRef  # noqa: E402
-from checks import check_bench_agreement, check_same_image, integrator_images  # noqa: E402
+from checks import ROOM_XML, check_bench_agreement, check_same_image, integrator_images, write_test_scene  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -42,23 +42,10 @@ def _shape_xml(rng, kind, i):
 def write_scene(path, kinds, n, seed, meshes):
     rng = np.random.default_rng(seed)
     shapes = [_shape_xml(rng, kinds[i % len(kinds)], i) for i in range(n)]
-    if meshes:      # a room around them, a cube, and an emitting sphere (Mitsuba's usual light)
-        shapes += ['<shape type="cube" id="room"><transform name="to_world"><scale value="5"/></transform>'
-                   '<boolean name="flip_normals" value="true"/></shape>',
-                   '<shape type="cube" id="box"><transform name="to_world"><scale value="0.7"/>'
-                   '<translate x="1" y="-2" z="1"/></transform></shape>',
-                   '<shape type="sphere" id="lamp"><point name="center" x="0" y="4" z="0"/>'
-                   '<float name="radius" value="0.4"/><emitter type="area"><rgb name="radiance" value="5"/>'
-                   '</emitter></shape>']
-    path.write_text(f"""<scene version="3.0.0">
-    <sensor type="perspective"><float name="fov" value="70"/>
-        <transform name="to_world"><lookat origin="4.5, 3.5, 4.5" target="0, 0, 0" up="0, 1, 0"/></transform>
-        <film type="hdrfilm"><integer name="width" value="128"/><integer name="height" value="96"/></film>
-    </sensor>
-    <emitter type="constant"/>
-    {chr(10).join(shapes)}
-</scene>""")
-    return path
+    if meshes:      # a room around them, a cube, and an emitting sphere
+        shapes += [ROOM_XML, '<shape type="cube" id="box"><transform name="to_world"><scale value="0.7"/>'
+                             '<translate x="1" y="-2" z="1"/></transform></shape>']
+    return write_test_scene(path, "\n".join(shapes))
 
 
 @pytest.mark.slow

@@ -13,7 +13,7 @@ mi = pytest.importorskip("mitsuba")
 from travlab import plugin  # noqa: E402
 from travlab.plugin.bench import BenchOptions, bench_scene  # noqa: E402
 from travlab.scenes.search import SceneRef  # noqa: E402
-from checks import check_bench_agreement, check_same_image, integrator_images  # noqa: E402
+from checks import ROOM_XML, check_bench_agreement, check_same_image, integrator_images, write_test_scene  # noqa: E402
 
 plugin.use_variant("llvm_ad_rgb")
 
@@ -54,20 +54,7 @@ def _instance(rng, i):
 def write_scene(path, n, seed):
     rng = np.random.default_rng(seed)
     instances = "\n".join(_instance(rng, i) for i in range(n))
-    path.write_text(f"""<scene version="3.0.0">
-    <sensor type="perspective"><float name="fov" value="70"/>
-        <transform name="to_world"><lookat origin="4.5, 3.5, 4.5" target="0, 0, 0" up="0, 1, 0"/></transform>
-        <film type="hdrfilm"><integer name="width" value="128"/><integer name="height" value="96"/></film>
-    </sensor>
-    <emitter type="constant"/>
-    {GROUPS}
-    {instances}
-    <shape type="cube" id="room"><transform name="to_world"><scale value="5"/></transform>
-        <boolean name="flip_normals" value="true"/></shape>
-    <shape type="sphere" id="lamp"><point name="center" x="0" y="4" z="0"/><float name="radius" value="0.4"/>
-        <emitter type="area"><rgb name="radiance" value="5"/></emitter></shape>
-</scene>""")
-    return path
+    return write_test_scene(path, "\n".join([GROUPS, instances, ROOM_XML]))
 
 
 @pytest.mark.slow

@@ -71,11 +71,6 @@ class AnalyticPrims:
         hi[cyl] = np.maximum(hi[cyl], (top + disk)[cyl])
         return np.concatenate([lo, hi], axis=1)
 
-    def boxes32(self) -> np.ndarray:
-        """(6, N) float32 boxes, rounded outwards: they contain the float64 ones."""
-        from .boxes import outward32
-        return outward32(self.boxes())
-
     def shifted(self, origin) -> "AnalyticPrims":
         """The primitives in the frame of ``origin`` (build/frame.py)."""
         m = self.to_world.copy()

@@ -91,11 +91,6 @@ class Instances:
         w = np.einsum("nij,ncj->nci", self.to_world[:, :, :3], corners) + self.to_world[:, None, :, 3]
         return np.concatenate([w.min(1), w.max(1)], axis=1)
 
-    def boxes32(self) -> np.ndarray:
-        """(6, N) float32 boxes, rounded outwards: they contain the float64 ones."""
-        from .boxes import outward32
-        return outward32(self.boxes())
-
     def digest(self) -> str:
         h = hashlib.blake2b(digest_size=16)
         for g in self.groups:

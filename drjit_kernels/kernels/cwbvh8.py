@@ -20,14 +20,14 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from .lane_state import begin, refill, results
 from ..layout.cwbvh8 import ROOT_GROUP
 from ..layout.fetch import fetch4
+from .inputs import kernel_inputs
 from .instance import enter_instance
-from .lane_state import LevelState
+from .lane_state import LevelState, begin, refill, results
 from .node_cwbvh8 import new_stack, pop, push, ray_octant_inverse, start, visit_wide_node
 from .syntax import syntax
-from .triangle import instance_reference, intersect_record, record_buffer
+from .triangle import instance_reference, intersect_record
 
 #: node groups with no inner child left have bits <= this.
 NO_INNER = 0x00FFFFFF
@@ -71,11 +71,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     t = backend()
     UInt32, Int32 = t.UInt32, t.Int32
     if_if = cfg.loop == "if_if"
-    nodes, tris, verts = accel.sources(cfg)
-    buf = record_buffer(cfg, tris, verts)
-    visit = accel.node_step or visit_wide_node
-    prims = accel.prims               # None: triangles only, and the triangle-only kernel
-    instances = accel.instances       # None: one level, and the one-level kernel
+    nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_wide_node)
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)

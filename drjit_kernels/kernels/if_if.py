@@ -15,8 +15,9 @@ from ..layout.instances import INSTANCE_EXIT
 from .instance import enter_instance
 from .lane_state import ENTRYPOINT_SENTINEL, LevelState, begin, refill, results
 from .node_bvh2 import new_stack, pop, push, start, visit_node
+from .inputs import kernel_inputs
 from .syntax import syntax
-from .triangle import intersect_slot, record_buffer
+from .triangle import intersect_slot
 
 
 @syntax
@@ -24,11 +25,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
     """(hitT, hitAddr, counters, hitInst), as trace_while_while (instances too)."""
     t = backend()
     Int32, UInt32 = t.Int32, t.UInt32
-    nodes, tris, verts = accel.sources(cfg)
-    buf = record_buffer(cfg, tris, verts)
-    visit = accel.node_step or visit_node
-    prims = accel.prims               # None: triangles only, and the triangle-only kernel
-    instances = accel.instances       # None: one level, and the one-level kernel
+    nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)

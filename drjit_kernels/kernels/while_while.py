@@ -25,8 +25,9 @@ from .lane_state import ENTRYPOINT_SENTINEL, LevelState, begin, refill, results
 from ..layout.instances import INSTANCE_EXIT
 from .instance import enter_instance
 from .node_bvh2 import new_stack, pop, push, start, visit_node
+from .inputs import kernel_inputs
 from .syntax import syntax
-from .triangle import intersect_slot, record_buffer
+from .triangle import intersect_slot
 
 
 @syntax
@@ -41,11 +42,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
     frame; popping INSTANCE_EXIT brings the world ray back. (Speculative traversal does not
     apply: a parked leaf would have to remember its level.)"""
     Int32, UInt32 = backend().Int32, backend().UInt32
-    nodes, tris, verts = accel.sources(cfg)
-    buf = record_buffer(cfg, tris, verts)
-    visit = accel.node_step or visit_node
-    prims = accel.prims               # None: triangles only, and the triangle-only kernel
-    instances = accel.instances       # None: one level, and the one-level kernel
+    nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)

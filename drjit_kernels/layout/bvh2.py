@@ -137,7 +137,7 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
     entering an instance pushes two), and memory.InsufficientMemoryError when the host or
     device memory the pack needs is not available.
     """
-    depth = two_level_depth(bvh)
+    depth = two_level_depth([bvh.depth] + [b.depth for b in bvh.blas or []], entering=2)
     if depth > stack_size - 1:
         raise ValueError(f"the BVH has depth {depth}, too deep for a traversal stack of "
                          f"{stack_size} entries (needs stack_size >= {depth + 1})")

@@ -38,7 +38,7 @@ from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from ..build.frame import woop_error_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
-from .instances import instance_records, levels
+from .instances import instance_records, levels, two_level_depth
 from .woop import analytic_records, primitive_records
 
 WIDTH = 8
@@ -244,8 +244,7 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
     if wide is None:
         wide = collapse_to_wide(bvh, width=WIDTH, max_leaf=MAX_LEAF, vertices=vertices, faces=faces)
     wides = [wide] + [collapse_to_wide(tree, width=WIDTH, max_leaf=MAX_LEAF) for tree, *_ in trees[1:]]
-    depth = int(wides[0].depth) if len(wides) == 1 else \
-        int(wides[0].depth) + 3 + max(int(w.depth) for w in wides[1:])
+    depth = two_level_depth([w.depth for w in wides], entering=3)
     if depth > stack_size - 1:
         raise ValueError(f"the 8-wide BVH has depth {depth}, too deep for a traversal stack "
                          f"of {stack_size} entries (needs stack_size >= {depth + 1})")

@@ -24,15 +24,16 @@ def levels(bvh, vertices, faces):
     return out
 
 
-def two_level_depth(bvh) -> int:
-    """The stack depth a traversal needs: the tree's, or with instances the top level's plus
-    the two entries of an instance (the rest of the leaf, INSTANCE_EXIT) plus its group's."""
-    if bvh.instances is None:
-        return int(bvh.depth)
-    return int(bvh.depth) + 2 + max(int(b.depth) for b in bvh.blas)
+def two_level_depth(depths, entering: int) -> int:
+    """The stack depth a traversal needs, from the packed trees' ``depths`` (the top level's
+    first, then each group's): the top level's alone, or with instances the top level's plus
+    the ``entering`` entries an instance pushes (the rest of its work, the exit) plus the
+    deepest group's."""
+    top, *groups = (int(d) for d in depths)
+    return top + entering + max(groups) if groups else top
 
 
-def instance_records(bvh, roots, root_words=None) -> np.ndarray:
+def instance_records(bvh, roots) -> np.ndarray:
     """(4I, 4) float32 records, per instance: the map from the top level's frame into its
     group tree's frame as three rows (L^-1 row k, T'_k), object = L^-1 (p - T'), and (root,
     base, 0, 0) as integer bits: the group tree's root (``roots[group]``) and the instance's
