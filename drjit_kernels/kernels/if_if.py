@@ -14,7 +14,7 @@ from ..backend import backend
 from ..layout.instances import INSTANCE_EXIT
 from .instance import enter_instance
 from .lane_state import ENTRYPOINT_SENTINEL, LevelState, begin, refill, results
-from .node_bvh2 import new_stack, pop, push, start, visit_node
+from .node_bvh2 import descend, new_stack, pop, push, start, visit_node
 from .inputs import kernel_inputs
 from .syntax import syntax
 from .triangle import intersect_slot
@@ -49,13 +49,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
                 ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
-                near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
-                if neither:
-                    nodeAddr, stackPtr = pop(stack, stackPtr)
-                else:
-                    nodeAddr = near
-                    if both:
-                        stackPtr = push(stack, stackPtr, far)
+                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg)
         enter = (curLeaf >= 0) & (nodeAddr < 0)
         if enter:
             curLeaf = nodeAddr

@@ -11,6 +11,7 @@ from ..layout.fetch import fetch4
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .lane_state import ENTRYPOINT_SENTINEL
 from .ray_box import intersect_children
+from .syntax import syntax
 
 
 def new_stack(cfg):
@@ -61,3 +62,17 @@ def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
     near = dr.select(traverseChild0 & ~swap, child0, child1)
     far = dr.select(swap, child0, child1)
     return near, far, both, ~traverseChild0 & ~traverseChild1
+
+
+@syntax
+def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg):
+    """(nodeAddr, stackPtr) after visiting inner node ``nodeAddr``: on to the nearer hit
+    child with the farther one pushed, or the top of the stack when neither is hit."""
+    near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
+    if neither:
+        nodeAddr, stackPtr = pop(stack, stackPtr)
+    else:
+        nodeAddr = near
+        if both:
+            stackPtr = push(stack, stackPtr, far)
+    return nodeAddr, stackPtr

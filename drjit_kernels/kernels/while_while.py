@@ -24,7 +24,7 @@ from ..backend import backend
 from .lane_state import ENTRYPOINT_SENTINEL, LevelState, begin, refill, results
 from ..layout.instances import INSTANCE_EXIT
 from .instance import enter_instance
-from .node_bvh2 import new_stack, pop, push, start, visit_node
+from .node_bvh2 import descend, new_stack, pop, push, start, visit_node
 from .inputs import kernel_inputs
 from .syntax import syntax
 from .triangle import intersect_slot
@@ -68,13 +68,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
                 ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
-                near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
-                if neither:
-                    nodeAddr, stackPtr = pop(stack, stackPtr)
-                else:
-                    nodeAddr = near
-                    if both:
-                        stackPtr = push(stack, stackPtr, far)
+                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg)
                 if cfg.postpone >= 1:
                     if (nodeAddr < 0) & (leafAddr >= 0):
                         leafAddr = nodeAddr
