@@ -12,7 +12,12 @@ crytek_sponza and bunny:
     sbvh     409 - 1,083 (1.38 references/tri)    1,500
     pack     770 - 860 per triangle reference     1,000
 
-plus FIXED_BYTES for the interpreter's working set. Device bytes of a pack are the
+plus FIXED_BYTES for the interpreter's working set. The device builders (lbvh, ploc) hold
+their arrays on the active backend's device and the finished tree on the host: peak
+resident growth on LLVM, where both are host memory, was 356 (lbvh) and 456 (ploc) bytes
+per triangle on a random soup of 1M triangles (single-triangle leaves: the most nodes);
+DEVICE_BUILD_BYTES_PER_TRIANGLE splits a rounded-up figure into the host's and the
+device's share. Device bytes of a pack are the
 exact sizes of the bvh2 buffers. A trace of N rays holds the ray buffers (32 B a ray),
 their canonical copies (33 B), the kernel's output (8 B) and the hits (17 B), with
 ``stats`` four more UInt32 counters and their copies (32 B): TRACE_BYTES_PER_RAY rounds
@@ -33,6 +38,7 @@ import os
 import re
 
 BUILD_BYTES_PER_TRIANGLE = {"sah": 900, "sweep": 550, "sbvh": 1500}
+DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450)}   # (host, device)
 PACK_HOST_BYTES_PER_REFERENCE = 1000
 FIXED_BYTES = 64 << 20
 TRACE_BYTES_PER_RAY = 128
@@ -201,21 +207,44 @@ def _check(needed: int, where: str, what: str, advice, backend: str | None = Non
 
 
 def build_bytes(n_triangles: int, builder: str) -> int:
-    """Estimated peak host bytes of building a BVH over ``n_triangles`` with ``builder``."""
+    """Estimated peak host bytes of building a BVH over ``n_triangles`` with a host
+    ``builder`` (a device builder: its host and device bytes together)."""
+    if builder in DEVICE_BUILD_BYTES_PER_TRIANGLE:
+        return sum(device_build_bytes(n_triangles, builder))
     per = BUILD_BYTES_PER_TRIANGLE.get(builder, max(BUILD_BYTES_PER_TRIANGLE.values()))
     return FIXED_BYTES + per * int(n_triangles)
 
 
-def check_build_memory(n_triangles: int, builder: str):
-    """Raise InsufficientMemoryError if building over ``n_triangles`` may not fit in host memory."""
+def device_build_bytes(n_triangles: int, builder: str):
+    """(host bytes, device bytes) of building over ``n_triangles`` with a device builder."""
+    host, device = DEVICE_BUILD_BYTES_PER_TRIANGLE[builder]
+    return FIXED_BYTES + host * int(n_triangles), device * int(n_triangles)
+
+
+def check_build_memory(n_triangles: int, builder: str, backend: str | None = None):
+    """Raise InsufficientMemoryError if building over ``n_triangles`` may not fit: in host
+    memory, and for a device builder on CUDA in device memory as well."""
+    builders = sorted(set(BUILD_BYTES_PER_TRIANGLE) | set(DEVICE_BUILD_BYTES_PER_TRIANGLE),
+                      key=lambda b: build_bytes(n_triangles, b))
+
     def advice(avail):
         fit = [f"'{b}' (about {format_bytes(build_bytes(n_triangles, b))})"
-               for b in sorted(BUILD_BYTES_PER_TRIANGLE, key=BUILD_BYTES_PER_TRIANGLE.get)
-               if b != builder and build_bytes(n_triangles, b) <= avail]
+               for b in builders if b != builder and build_bytes(n_triangles, b) <= avail]
         return "Use a smaller scene" + (f", or another builder: {', '.join(fit)}" if fit else "")
-    _check(build_bytes(n_triangles, builder), "host",
-           f"building a BVH over {n_triangles:,} triangle{'s' if n_triangles != 1 else ''} with the "
-           f"'{builder}' builder", advice)
+    what = (f"building a BVH over {n_triangles:,} triangle{'s' if n_triangles != 1 else ''} with the "
+            f"'{builder}' builder")
+    if builder not in DEVICE_BUILD_BYTES_PER_TRIANGLE:
+        _check(build_bytes(n_triangles, builder), "host", what, advice)
+        return
+    if backend is None:
+        from .backend import backend as active
+        backend = active().name
+    host, device = device_build_bytes(n_triangles, builder)
+    if backend != "cuda":
+        _check(host + device, "host", what, advice, backend)
+    else:
+        _check(host, "host", what, advice, backend)
+        _check(device, "device", what, "Use a smaller scene, or a host builder ('sah', 'sweep')", backend)
 
 
 def bvh2_bytes(bvh):

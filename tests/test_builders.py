@@ -12,7 +12,8 @@ from travlab.drjit_kernels.build import BUILDERS, resolve_options
 from oracle import unexplained_mismatches
 from checks import check_any, check_clipped_tree, random_mesh, random_soup, rays, soup
 
-BUILDER_NAMES = ("sah", "sweep", "sbvh")
+BUILDER_NAMES = ("sah", "sweep", "sbvh", "lbvh", "ploc")
+DEVICE_BUILDERS = ("lbvh", "ploc")
 SAH_TOLERANCE = 1.02
 
 
@@ -44,7 +45,7 @@ def test_shared_vertex_meshes_with_degenerates(builder, grid):
     check_any(builder, dk.build(v, f, builder=builder, cache=False), v, f)
 
 
-@pytest.mark.parametrize("builder", ("sweep", "sbvh"))
+@pytest.mark.parametrize("builder", ("sweep", "sbvh") + DEVICE_BUILDERS)
 def test_awkward_inputs(builder):
     cases = []
     v = np.zeros((3, 3), np.float32)
@@ -74,6 +75,24 @@ def test_depth_limit(builder, max_depth):
     check_any(builder, bvh, v, f, max_depth=max_depth)
     with pytest.raises(ValueError, match="max_depth"):
         dk.build(*random_soup(8 * 2 ** max_depth + 1, seed=1), builder=builder, max_depth=max_depth, cache=False)
+
+
+@pytest.mark.parametrize("builder", DEVICE_BUILDERS)
+def test_device_builders_refuse_trees_deeper_than_max_depth(builder):
+    v, f = random_soup(3000, seed=5)
+    bvh = dk.build(v, f, builder=builder, cache=False)
+    check_any(builder, bvh, v, f, max_depth=bvh.depth)
+    with pytest.raises(ValueError, match=f"{bvh.depth} levels deep, more than max_depth={bvh.depth - 1}"):
+        dk.build(v, f, builder=builder, max_depth=bvh.depth - 1, cache=False)
+
+
+@pytest.mark.parametrize("builder", DEVICE_BUILDERS)
+@pytest.mark.parametrize("max_leaf_size", [1, 2, 5])
+def test_leaf_size_limit_device(builder, max_leaf_size):
+    v, f = random_soup(2000, seed=6, size=0.3)    # large overlapping triangles: the SAH wants big leaves
+    bvh = dk.build(v, f, builder=builder, max_leaf_size=max_leaf_size, cache=False)
+    check_any(builder, bvh, v, f, max_leaf_size=max_leaf_size)
+    assert bvh.count.max() == max_leaf_size
 
 
 @pytest.mark.parametrize("max_leaf_size", [1, 3])
@@ -151,7 +170,7 @@ def test_sah_ordering_on_sibenik(shared_scene):
 # --- determinism, options, cache ----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("builder", ("sweep", "sbvh"))
+@pytest.mark.parametrize("builder", ("sweep", "sbvh") + DEVICE_BUILDERS)
 def test_deterministic(builder):
     v, f = with_huge_triangles(*random_soup(1500, seed=12, size=0.1))
     a = dk.build(v, f, builder=builder, cache=False)

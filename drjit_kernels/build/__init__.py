@@ -1,6 +1,7 @@
 """BVH construction: the public entry ``build`` (validate the mesh, pick a builder, go
-through the disk cache), the builders (binned.py, sweep.py, sbvh.py), the neutral tree
-(bvh.py), the 8-wide collapse (collapse_wide.py) and the cache (cache.py)."""
+through the disk cache), the builders (numpy on the host: binned.py, sweep.py, sbvh.py;
+Dr.Jit kernels on the active backend: lbvh.py, ploc.py), the neutral tree (bvh.py), the
+8-wide collapse (collapse_wide.py) and the cache (cache.py)."""
 
 from __future__ import annotations
 
@@ -15,13 +16,15 @@ from . import cache as build_cache
 from .binned import build_sah
 from .sbvh import build_sbvh
 from .sweep import build_sweep
+from .lbvh import build_lbvh
+from .ploc import build_ploc
 from .analytic import AnalyticPrims
 from .instances import Instances
 from .bvh import BVH
 from .frame import extra_boxes, frame_origin, to_frame
 from ..memory import check_build_memory
 
-BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh}
+BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh, "lbvh": build_lbvh, "ploc": build_ploc}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
 
 

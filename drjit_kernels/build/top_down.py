@@ -252,7 +252,7 @@ def build_levels(ids, box, n_triangles: int, options: dict, finder: SplitFinder,
     return _assemble(levels, prims, n_triangles, refit=finder.clips), depth
 
 
-def _empty_bvh(n_triangles: int) -> BVH:
+def empty_bvh(n_triangles: int) -> BVH:
     """A lone empty leaf with a zero box: the tree over no triangles."""
     z = np.zeros((1, 3), np.float32)
     return BVH(lo=z, hi=z.copy(), left=np.full(1, -1, np.int32), right=np.full(1, -1, np.int32),
@@ -289,7 +289,7 @@ def build_top_down(name: str, vertices, faces, options: dict, make_finder, progr
     if ids.shape[0] == 0:
         if progress is not None:
             progress(0, 0)
-        bvh, depth = _empty_bvh(n_triangles), 0
+        bvh, depth = empty_bvh(n_triangles), 0
     else:
         bvh, depth = build_levels(ids, box, n_triangles, options, make_finder(ids, box), progress)
     bvh.builder = name

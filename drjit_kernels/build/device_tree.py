@@ -1,0 +1,210 @@
+"""From the binary hierarchy of a device builder to the neutral BVH (bvh.py), as Dr.Jit
+kernels: bottom-up boxes and the SAH collapse into leaves, top-down the node numbering.
+
+The hierarchy has n primitive leaves (node n - 1 + k is the k-th primitive of the sorted
+order) and n - 1 inner nodes (0 is the root), given by their two children. Bottom up,
+pass by pass, the nodes finished in the previous pass bump a counter of their parent; a
+parent whose second child arrives is finished now, from two children finished before this
+pass (Karras 2012's atomic counters, with a pass boundary instead of a memory fence). Each
+node's optimal SAH cost (sah.SahCost: a leaf of at most ``max_leaf_size`` primitives, or
+the node plus its children's costs) decides where subtrees become leaves. Top down, the
+kept nodes are numbered with the two children of a node next to each other, and each
+leaf's primitives are listed in prim_index. Both sweeps take one pass per level.
+"""
+
+from __future__ import annotations
+
+from time import perf_counter
+
+import drjit as dr
+import numpy as np
+
+from .bvh import BVH
+from .device_prims import device_types, sorted_primitives
+from .sah import SahCost
+from .top_down import empty_bvh
+
+
+def _half_area(t, lo, hi):
+    e = t.Array3f(dr.maximum(hi - lo, 0.0))
+    e64 = [t.Float64(e[k]) for k in range(3)]
+    return e64[0] * e64[1] + e64[2] * (e64[0] + e64[1])
+
+
+def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, node_cost: float,
+           triangle_cost: float, progress=None) -> BVH:
+    """The BVH over the sorted primitives ``ids`` with boxes ``lo``, ``hi`` (Array3f, n each)
+    and the binary hierarchy ``left``, ``right`` (UInt32, n - 1 each; see module)."""
+    t = device_types()
+    n = len(ids)
+    total = 2 * n - 1
+    node = dr.arange(t.UInt32, total)
+    inner = node < n - 1
+    nlo = dr.zeros(t.Float, 3 * total)
+    nhi = dr.zeros(t.Float, 3 * total)
+    dr.scatter(nlo, lo, n - 1 + dr.arange(t.UInt32, n))
+    dr.scatter(nhi, hi, n - 1 + dr.arange(t.UInt32, n))
+    cnt = dr.select(inner, 0, t.UInt32(1))
+    size = dr.select(inner, 0, t.UInt32(1))
+    cost = dr.zeros(t.Float64, total)
+    dr.scatter(cost, triangle_cost * _half_area(t, lo, hi), n - 1 + dr.arange(t.UInt32, n))
+    as_leaf = dr.select(inner, False, True)
+    parent = dr.zeros(t.UInt32, total)
+    k = dr.arange(t.UInt32, n - 1)
+    dr.scatter(parent, k, left)
+    dr.scatter(parent, k, right)
+    arrivals = dr.zeros(t.UInt32, n - 1)
+    dr.eval(nlo, nhi, cnt, size, cost, as_leaf, parent, arrivals)
+
+    frontier = n - 1 + dr.arange(t.UInt32, n)
+    while len(frontier) > 1 or (len(frontier) == 1 and frontier.numpy()[0] != 0):
+        up = dr.gather(t.UInt32, parent, frontier)
+        old = dr.scatter_inc(arrivals, up)
+        dr.eval(old)
+        p = dr.gather(t.UInt32, up, dr.compress(old == 1))
+        plo, phi, pcnt, pcost, leaf, psize = _parents(t, p, left, right, nlo, nhi, cnt, cost, size,
+                                                      max_leaf_size, node_cost, triangle_cost)
+        dr.scatter(nlo, plo, p)
+        dr.scatter(nhi, phi, p)
+        dr.scatter(cnt, pcnt, p)
+        dr.scatter(cost, pcost, p)
+        dr.scatter(as_leaf, leaf, p)
+        dr.scatter(size, psize, p)
+        dr.eval(nlo, nhi, cnt, cost, as_leaf, size)
+        frontier = p
+        if len(p) == 0:
+            raise RuntimeError("the device builder's hierarchy is not a tree (a node has no finished parent)")
+
+    n_out = int(size.numpy()[0])
+    out = _emit(t, n, n_out, left, right, ids, nlo, nhi, cnt, size, as_leaf, progress)
+    out.n_triangles = n_triangles
+    return out
+
+
+def _parents(t, p, left, right, nlo, nhi, cnt, cost, size, max_leaf_size, node_cost, triangle_cost):
+    """Box, count, SAH cost, leaf choice and kept-subtree size of nodes ``p`` from their
+    children's, evaluated (so that no pending read holds the node arrays while they are
+    written: a scatter would then copy them)."""
+    l, r = dr.gather(t.UInt32, left, p), dr.gather(t.UInt32, right, p)
+    plo = dr.minimum(dr.gather(t.Array3f, nlo, l), dr.gather(t.Array3f, nlo, r))
+    phi = dr.maximum(dr.gather(t.Array3f, nhi, l), dr.gather(t.Array3f, nhi, r))
+    pcnt = dr.gather(t.UInt32, cnt, l) + dr.gather(t.UInt32, cnt, r)
+    area = _half_area(t, plo, phi)
+    split = node_cost * area + dr.gather(t.Float64, cost, l) + dr.gather(t.Float64, cost, r)
+    whole = triangle_cost * t.Float64(pcnt) * area
+    leaf = (pcnt <= max_leaf_size) & (whole <= split)
+    psize = dr.select(leaf, 1, 1 + dr.gather(t.UInt32, size, l) + dr.gather(t.UInt32, size, r))
+    out = plo, phi, pcnt, dr.select(leaf, whole, split), leaf, psize
+    dr.eval(*out)
+    return out
+
+
+def _emit(t, n, n_out, left, right, ids, nlo, nhi, cnt, size, as_leaf, progress):
+    """Top down: the kept nodes in the order root, then for every inner node its two
+    children side by side followed by the left child's descendants, then the right's."""
+    o_lo, o_hi = dr.zeros(t.Float, 3 * n_out), dr.zeros(t.Float, 3 * n_out)
+    o_left = dr.full(t.Int32, -1, n_out)
+    o_first, o_count = dr.zeros(t.UInt32, n_out), dr.zeros(t.UInt32, n_out)
+    prim_index = dr.zeros(t.UInt32, n)
+    # Frontier entries: node, its slot (or the slot of the leaf it lies under), the slot of
+    # its children's pair, its first primitive, its depth, and whether it is kept.
+    fn = t.UInt32(0)
+    slot, pair, first, depth, kept = t.UInt32(0), t.UInt32(1), t.UInt32(0), t.UInt32(0), t.Bool(True)
+    max_depth, placed = 0, 0
+    while len(fn):
+        is_prim = fn >= n - 1
+        leaf_here = kept & dr.gather(t.Bool, as_leaf, fn)
+        dr.scatter(o_lo, dr.gather(t.Array3f, nlo, fn), slot, kept)
+        dr.scatter(o_hi, dr.gather(t.Array3f, nhi, fn), slot, kept)
+        dr.scatter(o_first, first, slot, leaf_here)
+        dr.scatter(o_count, dr.gather(t.UInt32, cnt, fn), slot, leaf_here)
+        dr.scatter(prim_index, dr.gather(t.UInt32, ids, fn - (n - 1), is_prim), first, is_prim)
+        go = ~is_prim
+        split = go & kept & ~leaf_here
+        dr.scatter(o_left, t.Int32(pair), slot, split)
+        dr.eval(o_lo, o_hi, o_first, o_count, prim_index, o_left)
+        keep_depth = dr.select(kept, depth, 0)
+        max_depth = max(max_depth, int(dr.max(keep_depth).numpy()[0]) if len(keep_depth) else 0)
+        placed += int(dr.count(is_prim).numpy()[0]) if len(is_prim) else 0
+        if progress is not None:
+            progress(placed, n)
+        sel = dr.compress(go)
+        if len(sel) == 0:
+            break
+        fn_s = dr.gather(t.UInt32, fn, sel)
+        l, r = dr.gather(t.UInt32, left, fn_s), dr.gather(t.UInt32, right, fn_s)
+        split_s = dr.gather(t.Bool, split, sel)
+        slot_s, pair_s = dr.gather(t.UInt32, slot, sel), dr.gather(t.UInt32, pair, sel)
+        first_s, depth_s = dr.gather(t.UInt32, first, sel), dr.gather(t.UInt32, depth, sel)
+        size_l = dr.gather(t.UInt32, size, l)
+        cnt_l = dr.gather(t.UInt32, cnt, l)
+        m = len(sel)
+        two = dr.arange(t.UInt32, 2 * m)
+        half, right_side = two >> 1, (two & 1) == 1
+        fn = dr.select(right_side, dr.gather(t.UInt32, r, half), dr.gather(t.UInt32, l, half))
+        sp = dr.gather(t.Bool, split_s, half)
+        own = dr.gather(t.UInt32, pair_s, half) + dr.select(right_side, 1, 0)
+        slot = dr.select(sp, own, dr.gather(t.UInt32, slot_s, half))
+        pair = dr.select(right_side, dr.gather(t.UInt32, pair_s, half) + 1 + dr.gather(t.UInt32, size_l, half),
+                         dr.gather(t.UInt32, pair_s, half) + 2)
+        first = dr.gather(t.UInt32, first_s, half) + dr.select(right_side, dr.gather(t.UInt32, cnt_l, half), 0)
+        depth = dr.gather(t.UInt32, depth_s, half) + 1
+        kept = sp
+        dr.eval(fn, slot, pair, first, depth, kept)
+
+    o_left = o_left.numpy().astype(np.int32)
+    lo = o_lo.numpy().reshape(-1, 3)
+    hi = o_hi.numpy().reshape(-1, 3)
+    bvh = BVH(lo=lo.astype(np.float32), hi=hi.astype(np.float32), left=o_left,
+              right=np.where(o_left >= 0, o_left + 1, -1).astype(np.int32),
+              first=o_first.numpy().astype(np.int32), count=o_count.numpy().astype(np.int32),
+              prim_index=prim_index.numpy().astype(np.uint32), n_triangles=0)
+    bvh.depth = max_depth
+    return bvh
+
+
+def single_leaf(ids, lo, hi, n_triangles: int) -> BVH:
+    """The tree over one primitive: a lone leaf."""
+    b = np.concatenate([lo.numpy().reshape(-1, 3), hi.numpy().reshape(-1, 3)], axis=1)
+    return BVH(lo=b[:, :3].astype(np.float32), hi=b[:, 3:].astype(np.float32), left=np.full(1, -1, np.int32),
+               right=np.full(1, -1, np.int32), first=np.zeros(1, np.int32), count=np.ones(1, np.int32),
+               prim_index=ids.numpy().astype(np.uint32), n_triangles=n_triangles)
+
+
+def check_depth(builder: str, depth: int, max_depth: int) -> None:
+    """A ValueError when a bottom-up tree came out deeper than ``max_depth``: these builders
+    cannot bound the depth; the top-down ones can."""
+    if depth > max_depth:
+        raise ValueError(f"the {builder} BVH is {depth} levels deep, more than max_depth={max_depth} "
+                         f"(the traversal stack's bound); use builder 'sah', 'sweep' or 'sbvh', which "
+                         f"keep to max_depth, or raise max_depth and the stack size")
+
+
+def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxes) -> BVH:
+    """A device builder: sort the primitives, ``hierarchy(codes, lo, hi)`` -> (left, right),
+    then the boxes, the SAH leaves and the numbering (device_tree.finish)."""
+    t0 = perf_counter()
+    if options["max_leaf_size"] < 1 or options["max_depth"] < 0:
+        raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
+    n_triangles = int(faces.shape[0])
+    n_extra = 0 if extra_boxes is None else int(extra_boxes.shape[1])
+    ids, lo, hi, codes = sorted_primitives(vertices, faces, extra_boxes)
+    n = len(ids)
+    cost = dict(max_leaf_size=options["max_leaf_size"], node_cost=options["node_cost"],
+                triangle_cost=options["triangle_cost"])
+    if n == 0:
+        bvh = empty_bvh(n_triangles)
+    elif n == 1:
+        bvh = single_leaf(ids, lo, hi, n_triangles)
+    else:
+        left, right = hierarchy(codes, lo, hi)
+        dr.eval(left, right)
+        bvh = finish(left, right, ids, lo, hi, n_triangles=n_triangles, progress=progress, **cost)
+    if progress is not None and n <= 1:
+        progress(n, n)
+    check_depth(name, bvh.depth, options["max_depth"])
+    bvh.builder, bvh.options = name, options
+    bvh.sah_cost = SahCost(options["node_cost"], options["triangle_cost"]).tree(bvh)
+    bvh.excluded = n_triangles + n_extra - n
+    bvh.build_seconds = perf_counter() - t0
+    return bvh
