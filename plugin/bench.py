@@ -16,7 +16,8 @@ import numpy as np
 from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.config import parse_config_spec
 from travlab.drjit_kernels.memory import check_trace_memory
-from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
+from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
+from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
 
 from .compare import Agreement
 from .intersectors import MitsubaIntersector, TravlabIntersector
@@ -74,12 +75,12 @@ def _secondary_sets(data, prim_rays, pixels, hits, opts, ao_radius):
     o, d, _, _ = prim_rays.to_numpy()
     o, d = o[hit].astype(np.float64), d[hit].astype(np.float64)
     p = o + d * hits["t"][hit][:, None]
-    so, sd, _ = data.secondary_rays(p, hits["tri"][hit], d, pixels[hit], opts.spp2)
-    batches = sorted_batches(so, sd, *data.box, batch_size=opts.batch_size, sort=opts.sort)
+    so, sd, _ = data.secondary_rays_device(p, hits["tri"][hit], d, pixels[hit], opts.spp2)
+    batches = sorted_batches_device(so, sd, *data.box, batch_size=opts.batch_size, sort=opts.sort)
     out = {}
     for ray_type, tmax in (("ao", ao_radius), ("diffuse", UNBOUNDED)):
         if ray_type in opts.ray_types:
-            out[ray_type] = [dk.Rays.from_numpy(so[b], sd[b], 0.0, tmax) for b in batches]
+            out[ray_type] = [gathered_rays(so, sd, b, 0.0, tmax) for b in batches]
     return out
 
 

@@ -5,9 +5,11 @@
 Every (scene, builder) is built afresh (the disk cache is bypassed, so the
 times are build times) and reported with ``BVH.stats()``: SAH cost under the
 paper's cost model (node 1, triangle 1), node, leaf and reference counts,
-average leaf size, duplication, depth, build seconds. The document records
-the CPU, the load average around the run and the date, since build times
-depend on them.
+average leaf size, duplication, depth, build seconds. The device builders
+(lbvh, ploc) run on the ``--variant``'s backend, after one warm-up build that
+compiles their kernels (a one-time cost per machine: Dr.Jit caches them on
+disk). The document records the CPU, the GPU where one is used, the load
+average around the run and the date, since build times depend on them.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from time import perf_counter
 
 import numpy as np
 
-BUILDERS = ("sah", "sweep", "sbvh")
+BUILDERS = ("sah", "sweep", "sbvh", "lbvh", "ploc")
 
 
 def cpu_model() -> str:
@@ -43,13 +45,13 @@ def load_average():
         return None
 
 
-def scene_mesh(name: str):
+def scene_mesh(name: str, variant: str = "llvm_ad_rgb"):
     """(SceneRef, vertices, faces) of a scene name or path, as travlab's benchmark loads it."""
     from travlab import plugin
     from travlab.plugin.scene_triangles import scene_triangles
     from travlab.scenes.search import resolve
 
-    plugin.use_variant("llvm_ad_rgb")
+    plugin.use_variant(variant)
     ref = resolve(name)
     soup = scene_triangles(str(ref.xml_path))
     return ref, soup.vertices, soup.faces
@@ -65,14 +67,33 @@ def measure(vertices, faces, builder: str) -> dict:
     return stats
 
 
-def report(scenes, builders=BUILDERS, echo=print) -> dict:
+def warm_up(builders) -> None:
+    """Build a small soup once with each device builder, so that its kernels are compiled."""
+    from travlab import drjit_kernels as dk
+    from travlab.drjit_kernels.memory import DEVICE_BUILD_BYTES_PER_TRIANGLE
+
+    rng = np.random.default_rng(0)
+    v = rng.random((3000, 3)).astype(np.float32)
+    f = np.arange(3000, dtype=np.uint32).reshape(-1, 3)
+    for b in builders:
+        if b in DEVICE_BUILD_BYTES_PER_TRIANGLE:
+            dk.build(v, f, builder=b, cache=False)
+
+
+def report(scenes, builders=BUILDERS, echo=print, variant: str = "llvm_ad_rgb") -> dict:
+    from travlab.drjit_kernels.device import device_name
+
     rows = []
     started = datetime.datetime.now(datetime.timezone.utc)
     load_before = load_average()
+    warmed = False
     for name in scenes:
         t0 = perf_counter()
-        ref, v, f = scene_mesh(name)
+        ref, v, f = scene_mesh(name, variant)
         load_seconds = perf_counter() - t0
+        if not warmed:
+            warm_up(builders)
+            warmed = True
         for builder in builders:
             stats = measure(v, f, builder)
             rows.append({"scene": ref.name, "builder": builder, "triangles": int(f.shape[0]), **stats})
@@ -88,8 +109,11 @@ def report(scenes, builders=BUILDERS, echo=print) -> dict:
     return {
         "about": "BVH quality and build time per builder and scene: SAH cost under the paper's GPU cost "
                  "model (node 1, triangle 1, areas relative to the root), node/leaf/reference counts, "
-                 "duplication = references / triangles, depth, build seconds (numpy, one process, "
-                 "uncached; other work on the machine makes times noisy: see load_average)",
+                 "duplication = references / triangles, depth, build seconds (sah, sweep, sbvh: numpy "
+                 "on the host; lbvh, ploc: Dr.Jit on the variant's backend, kernels compiled beforehand; "
+                 "one process, uncached; other work on the machine makes times noisy: see load_average)",
+        "variant": variant,
+        "device": device_name(variant),
         "date": started.isoformat(timespec="seconds"),
         "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
@@ -107,6 +131,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene name (from $TRAVLAB_SCENES) or path")
     p.add_argument("--out", required=True, help="JSON file to write (atomically)")
     p.add_argument("--builders", default=",".join(BUILDERS), help="comma-separated builders")
+    p.add_argument("--variant", default="llvm_ad_rgb",
+                   help="Mitsuba variant whose backend the device builders run on: llvm_ad_rgb | cuda_ad_rgb")
     return p
 
 
@@ -122,7 +148,7 @@ def main(argv=None) -> int:
         print(f"unknown builder(s) {', '.join(unknown) or '(none given)'}; valid: {', '.join(AVAILABLE)}",
               file=sys.stderr)
         return 2
-    doc = report(args.scenes, builders)
+    doc = report(args.scenes, builders, variant=args.variant)
     write_json(args.out, doc)
     print(f"wrote {args.out}")
     return 0

@@ -38,7 +38,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--batch", type=positive_int, default=1 << 20,
                    help="secondary rays per sorted batch (default: 1048576 = 2^20, the paper's)")
     b.add_argument("--builder", default="sah",
-                   help="BVH builder(s), comma-separated: sah, sweep, sbvh (each scene is run once per builder)")
+                   help="BVH builder(s), comma-separated: sah, sweep, sbvh (numpy, host), lbvh, ploc "
+                        "(Dr.Jit, on the variant's device); each scene is run once per builder")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
     b.add_argument("--drop-nonfinite", action="store_true",
                    help="leave triangles with NaN/inf vertices out of travlab's tree (default: an error)")

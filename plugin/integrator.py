@@ -46,7 +46,8 @@ from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.build import BUILDERS
 from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
 from travlab.drjit_kernels.rays.morton import morton_pixel_order
-from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION, sorted_batches
+from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
+from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
 
 from .intersectors import MitsubaIntersector, TravlabIntersector
 from .pipeline import prepared_scene
@@ -332,22 +333,21 @@ def _make_class():
                 for start in range(0, len(hi), chunk):
                     sel = hi[start:start + chunk]
                     p = o[sel] + d[sel] * t[sel, None].astype(np.float64)
-                    so, sd, src = data.secondary_rays(p, tri[sel], d[sel], keys[sel], self.samples)
-                    idx = sorted_batches(so, sd, *data.box, batch_size=len(so), sort=self.sort)[0]
-                    owner = order[sel[src[idx]]]
+                    so, sd, src = data.secondary_rays_device(p, tri[sel], d[sel], keys[sel], self.samples)
+                    n_rays = dr.width(src)
+                    idx = sorted_batches_device(so, sd, *data.box, batch_size=n_rays, sort=self.sort)[0]
+                    owner = order[sel[src.numpy()[idx.numpy()]]]
                     if self.rays == "ao":
-                        blocked, st2 = _occluded(inter, dk.Rays.from_numpy(so[idx], sd[idx], 0.0, ao_radius),
-                                                 self.stats)
+                        blocked, st2 = _occluded(inter, gathered_rays(so, sd, idx, 0.0, ao_radius), self.stats)
                         free = ~blocked
                     else:
-                        hit2, t2, _, st2 = _closest(inter, dk.Rays.from_numpy(so[idx], sd[idx], 0.0, UNBOUNDED),
-                                                    self.stats)
+                        hit2, t2, _, st2 = _closest(inter, gathered_rays(so, sd, idx, 0.0, UNBOUNDED), self.stats)
                         free = np.where(hit2, -np.expm1(-np.where(hit2, t2, 0.0) / ao_radius), 1.0)
                     value += np.bincount(owner, weights=free, minlength=npx) / self.samples
                     for k, a in (st2 or {}).items():
                         stats[k] += np.bincount(owner, weights=a, minlength=npx)
-                    n_secondary += len(so)
-                    done += len(so)
+                    n_secondary += n_rays
+                    done += n_rays
                     progress(f"{self.rays} rays", done, total)
                 done += (npx - len(hi)) * per_sample
             progress(f"{self.rays} rays", total, total)

@@ -20,6 +20,7 @@ import numpy as np
 
 from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.rays.secondary import secondary_rays
+from travlab.drjit_kernels.rays.device import secondary_rays_device
 from travlab.drjit_kernels.trace import check_accel
 
 from .scene_triangles import finite_box, scene_triangles
@@ -91,6 +92,10 @@ class PreparedScene:
         ``points`` on primitives ``tri`` seen along ``view_dirs``; ``keys`` seed each hit's
         rotation (drjit_kernels.rays.secondary)."""
         return secondary_rays(points, self.hit_normals(tri, points), view_dirs, keys, per_hit, *self.box)
+
+    def secondary_rays_device(self, points, tri, view_dirs, keys, per_hit: int):
+        """secondary_rays, generated on the device (drjit_kernels.rays.device: the same rays)."""
+        return secondary_rays_device(points, self.hit_normals(tri, points), view_dirs, keys, per_hit, *self.box)
 
 
 _SCENES: OrderedDict = OrderedDict()

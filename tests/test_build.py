@@ -408,7 +408,7 @@ def test_invalid_input(vertices, faces, match):
 
 def test_unknown_builder():
     v, f = random_soup(4)
-    with pytest.raises(ValueError, match=r"'nope'.*valid builders: sah"):
+    with pytest.raises(ValueError, match=r"'nope'.*valid builders: lbvh, ploc, sah, sbvh, sweep"):
         build(v, f, builder="nope", cache=False)
 
 

@@ -188,9 +188,14 @@ def test_memory_error_suggests_a_builder_that_fits(monkeypatch):
     n = 10 ** 6
     limit = (memory.build_bytes(n, "sweep") + memory.build_bytes(n, "sah")) // 2
     monkeypatch.setenv(memory.ENV, str(limit))
-    with pytest.raises(memory.InsufficientMemoryError, match=r"another builder: 'sweep' \(about"):
+    with pytest.raises(memory.InsufficientMemoryError,
+                       match=r"another builder: 'lbvh' \(about [0-9.]+ MiB\), 'sweep' \(about [0-9.]+ MiB\)"):
         memory.check_build_memory(n, "sbvh")
     memory.check_build_memory(n, "sweep")
+    memory.check_build_memory(n, "lbvh")
+    monkeypatch.setenv(memory.ENV, str(memory.build_bytes(n, "lbvh")))
+    with pytest.raises(memory.InsufficientMemoryError, match="'ploc' builder needs about"):
+        memory.check_build_memory(n, "ploc")
 
 
 def test_pack_stops_before_an_upload_that_does_not_fit(monkeypatch):
