@@ -295,3 +295,8 @@ def check_trace_memory(n_rays: int, stats: bool = False, extra_bytes: int = 0, b
     _check(trace_bytes(n_rays, stats) + int(extra_bytes), "device", f"tracing {int(n_rays):,} rays",
            "Trace fewer rays at once: a smaller --res, fewer --spp2 or --samples, or smaller batches",
            backend)
+
+
+def check_host_memory(needed: int, what: str, advice: str) -> None:
+    """Raise InsufficientMemoryError if ``needed`` bytes of host memory for ``what`` may not fit."""
+    _check(int(needed), "host", what, advice)

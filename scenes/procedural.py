@@ -45,7 +45,7 @@ BUILTINS: dict[str, Builtin] = {
         name="hall",
         default_triangles=150_000,
         min_triangles=30_000,
-        max_triangles=20_000_000,
+        max_triangles=50_000_000,
         ao_radius=5.0,  # ~8% of the hall's length, the proportion of sibenik (250) and dabrovic_sponza (3)
         up="z",
         kind="interior (procedural basilica hall with clutter at many scales)",
@@ -617,6 +617,10 @@ def _detail_for(triangles: int, seed: int) -> float:
     return lo
 
 
+#: peak host bytes per triangle of build_hall (resident growth measured for 2M triangles: 197).
+GENERATE_BYTES_PER_TRIANGLE = 250
+
+
 def build_hall(triangles: int = BUILTINS["hall"].default_triangles, seed: int = 2009) -> HallMesh:
     """Generate the hall mesh in memory; deterministic for a given (triangles, seed, GENERATOR_VERSION)."""
     info = BUILTINS["hall"]
@@ -624,6 +628,9 @@ def build_hall(triangles: int = BUILTINS["hall"].default_triangles, seed: int = 
         raise ValueError(
             f"hall: triangles must be in [{info.min_triangles}, {info.max_triangles}], got {triangles}"
         )
+    from travlab.drjit_kernels.memory import FIXED_BYTES, check_host_memory
+    check_host_memory(FIXED_BYTES + GENERATE_BYTES_PER_TRIANGLE * int(triangles),
+                      f"generating the hall with {int(triangles):,} triangles", "Use a smaller hall:N")
     d = _detail_for(triangles, seed)
     m = _structure(d, seed)
     _clutter(m, triangles - m.face_count, d, np.random.default_rng(seed + 1))

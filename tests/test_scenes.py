@@ -317,3 +317,14 @@ def test_camera_looks_into_the_interior(hall, mitsuba_variant):
     assert t.min() > 1.0
     assert np.median(t) > 5.0
     assert math.isfinite(t.max())
+
+
+def test_hall_sizes_up_to_50m_and_the_memory_check(monkeypatch, tmp_path):
+    assert procedural.BUILTINS["hall"].max_triangles == 50_000_000
+    with pytest.raises(ValueError, match="takes 30000 to 50000000 triangles"):
+        resolve("hall:60M")
+    monkeypatch.setenv("TRAVLAB_MEMORY_LIMIT", "1G")
+    from travlab.drjit_kernels.memory import InsufficientMemoryError
+    with pytest.raises(InsufficientMemoryError, match="generating the hall with 50,000,000 triangles needs about"):
+        procedural.generate("hall", 50_000_000, cache_dir=tmp_path)
+    assert not any(tmp_path.iterdir())

@@ -24,6 +24,9 @@ from .device_prims import device_types, sorted_primitives
 from .sah import SahCost
 from .top_down import empty_bvh
 
+OPTIMIZERS = ("none", "treelet")
+"""What may follow a device builder's hierarchy: nothing, or treelet restructuring (treelet.py)."""
+
 
 def _half_area(t, lo, hi):
     e = t.Array3f(dr.maximum(hi - lo, 0.0))
@@ -186,6 +189,8 @@ def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxe
     t0 = perf_counter()
     if options["max_leaf_size"] < 1 or options["max_depth"] < 0:
         raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
+    if options.get("optimize", "none") not in OPTIMIZERS:
+        raise ValueError(f"build_{name}: optimize={options['optimize']!r} is not one of {', '.join(OPTIMIZERS)}")
     n_triangles = int(faces.shape[0])
     n_extra = 0 if extra_boxes is None else int(extra_boxes.shape[1])
     ids, lo, hi, codes = sorted_primitives(vertices, faces, extra_boxes)
@@ -199,6 +204,10 @@ def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxe
     else:
         left, right = hierarchy(codes, lo, hi)
         dr.eval(left, right)
+        if options.get("optimize", "none") == "treelet":
+            from .treelet import optimize
+            left, right = optimize(left, right, lo, hi, **cost)
+            dr.eval(left, right)
         bvh = finish(left, right, ids, lo, hi, n_triangles=n_triangles, progress=progress, **cost)
     if progress is not None and n <= 1:
         progress(n, n)
