@@ -23,7 +23,7 @@ from time import perf_counter
 
 import numpy as np
 
-BUILDERS = ("sah", "sweep", "sbvh", "lbvh", "ploc")
+BUILDERS = ("sah", "sweep", "sbvh", "lbvh", "ploc", "lbvh+treelet", "ploc+treelet")
 
 
 def cpu_model() -> str:
@@ -76,7 +76,7 @@ def warm_up(builders) -> None:
     v = rng.random((3000, 3)).astype(np.float32)
     f = np.arange(3000, dtype=np.uint32).reshape(-1, 3)
     for b in builders:
-        if b in DEVICE_BUILD_BYTES_PER_TRIANGLE:
+        if b.partition("+")[0] in DEVICE_BUILD_BYTES_PER_TRIANGLE:
             dk.build(v, f, builder=b, cache=False)
 
 
@@ -96,8 +96,8 @@ def report(scenes, builders=BUILDERS, echo=print, variant: str = "llvm_ad_rgb") 
             warmed = True
         for builder in builders:
             stats = measure(v, f, builder)
-            rows.append({"scene": ref.name, "builder": builder, "triangles": int(f.shape[0]), **stats})
-            echo(f"{ref.name:16s} {builder:6s} SAH {stats['sah_cost']:9.3f}  nodes {stats['nodes']:9d}  "
+            rows.append({"scene": ref.name, "triangles": int(f.shape[0]), **stats, "builder": builder})
+            echo(f"{ref.name:16s} {builder:12s} SAH {stats['sah_cost']:9.3f}  nodes {stats['nodes']:9d}  "
                  f"leaves {stats['leaves']:8d}  avg leaf {stats['avg_leaf_size']:5.2f}  "
                  f"dup {stats['duplication']:5.3f}  depth {stats['depth']:3d}  "
                  f"{stats['build_seconds']:8.2f} s  (scene load {load_seconds:.1f} s)")
@@ -138,7 +138,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    from travlab.drjit_kernels.build import BUILDERS as AVAILABLE
+    from travlab.drjit_kernels.build import BUILDER_NAMES as AVAILABLE
 
     from .atomic_file import write_json
 

@@ -39,7 +39,8 @@ def parser() -> argparse.ArgumentParser:
                    help="secondary rays per sorted batch (default: 1048576 = 2^20, the paper's)")
     b.add_argument("--builder", default="sah",
                    help="BVH builder(s), comma-separated: sah, sweep, sbvh (numpy, host), lbvh, ploc "
-                        "(Dr.Jit, on the variant's device); each scene is run once per builder")
+                        "(Dr.Jit, on the variant's device; with +treelet: restructured); each scene is "
+                        "run once per builder")
     b.add_argument("--ao-radius", type=float, default=None, help="AO ray length (scene units)")
     b.add_argument("--drop-nonfinite", action="store_true",
                    help="leave triangles with NaN/inf vertices out of travlab's tree (default: an error)")
@@ -104,11 +105,11 @@ def cmd_bench(args, console):
                         batch_size=args.batch, builder=args.builder, ao_radius=args.ao_radius,
                         skip_unsupported=args.skip_unsupported, drop_nonfinite=args.drop_nonfinite,
                         overrides=overrides)
-    from travlab.drjit_kernels.build import BUILDERS
+    from travlab.drjit_kernels.build import BUILDER_NAMES
     builders = [b.strip() for b in args.builder.split(",") if b.strip()]
     for b in builders:
-        if b not in BUILDERS:
-            raise ValueError(f"--builder {b!r} is not a builder; valid builders: {', '.join(sorted(BUILDERS))}")
+        if b not in BUILDER_NAMES:
+            raise ValueError(f"--builder {b!r} is not a builder; valid builders: {', '.join(sorted(BUILDER_NAMES))}")
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
     rows, failed, interrupted = [], [], False
     started = datetime.datetime.now(datetime.timezone.utc)

@@ -43,7 +43,7 @@ import mitsuba as mi
 import numpy as np
 
 from travlab import drjit_kernels as dk
-from travlab.drjit_kernels.build import BUILDERS
+from travlab.drjit_kernels.build import BUILDER_NAMES
 from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConfig, parse_config_spec
 from travlab.drjit_kernels.rays.morton import morton_pixel_order
 from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
@@ -87,7 +87,7 @@ PROPERTIES = {
     "sort": ("bool", False, (False, True)),
     "skip_unsupported": ("bool", False, (False, True)),
     "drop_nonfinite": ("bool", False, (False, True)),
-    "builder": ("string", "sah", tuple(BUILDERS)),
+    "builder": ("string", "sah", BUILDER_NAMES),
     **{name: (_flag_kind(name), None, CHOICES.get(name, f"see TraversalConfig.{name}"))
        for name in FIELDS},
 }

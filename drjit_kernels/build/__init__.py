@@ -27,6 +27,22 @@ from ..memory import check_build_memory
 BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh, "lbvh": build_lbvh, "ploc": build_ploc}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
 
+BUILDER_NAMES = tuple(BUILDERS) + ("lbvh+treelet", "ploc+treelet")
+"""What ``builder=`` and ``--builder`` take: a builder, or a device builder with the
+suffix ``+treelet`` (its option ``optimize="treelet"``)."""
+
+
+def split_builder(name: str, options: dict | None = None):
+    """(builder, options) of a builder name with an optional ``+treelet`` suffix; an error
+    naming the valid names for anything else."""
+    options = dict(options or {})
+    base, plus, suffix = str(name).partition("+")
+    if name not in BUILDER_NAMES:
+        raise ValueError(f"unknown builder {name!r}; valid builders: {', '.join(sorted(BUILDER_NAMES))}")
+    if plus:
+        options["optimize"] = suffix
+    return base, options
+
 
 def validate_mesh(vertices, faces):
     """The mesh as contiguous float32 (V, 3) vertices and uint32 (M, 3) faces.
@@ -96,7 +112,8 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
     per group (``bvh.blas``, each in its own frame) and this one over the instances' world
     boxes beside the other primitives (instance i as primitive n_triangles + K + i).
 
-    ``builder`` names an entry of BUILDERS; ``options`` go to it. With
+    ``builder`` names an entry of BUILDERS (or of BUILDER_NAMES: ``"ploc+treelet"`` is
+    ``"ploc"`` with ``optimize="treelet"``); ``options`` go to it. With
     ``cache`` the result is looked up by a hash of the mesh, builder and
     options, and stored after a build; a cached BVH has ``cached=True``, the original
     build's ``build_seconds`` and ``load_seconds``, the time taken to find and load it.
@@ -106,8 +123,7 @@ def build(vertices, faces, builder: str = "sah", *, cache: bool = True, progress
     memory.InsufficientMemoryError (a MemoryError) says so.
     """
     t0 = perf_counter()
-    if builder not in BUILDERS:
-        raise ValueError(f"unknown builder {builder!r}; valid builders: {', '.join(sorted(BUILDERS))}")
+    builder, options = split_builder(builder, options)
     vertices, faces = validate_mesh(vertices, faces)
     check_finite(vertices, faces, drop_nonfinite)
     options = resolve_options(builder, options)
