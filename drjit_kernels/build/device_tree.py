@@ -2,12 +2,11 @@
 kernels: bottom-up boxes and the SAH collapse into leaves, top-down the node numbering.
 
 The hierarchy has n primitive leaves (node n - 1 + k is the k-th primitive of the sorted
-order) and n - 1 inner nodes (0 is the root), given by their two children. Bottom up,
-pass by pass, the nodes finished in the previous pass bump a counter of their parent; a
-parent whose second child arrives is finished now, from two children finished before this
-pass (Karras 2012's atomic counters, with a pass boundary instead of a memory fence). Each
-node's optimal SAH cost (sah.SahCost: a leaf of at most ``max_leaf_size`` primitives, or
-the node plus its children's costs) decides where subtrees become leaves. Top down, the
+order) and n - 1 inner nodes (0 is the root), given by their two children. Bottom up
+(Nodes.bottom_up), pass by pass, each node is finished from two children finished before
+(treelet.py's sweeps run the same way). Each node's optimal SAH cost (sah.SahCost: a leaf
+of at most ``max_leaf_size`` primitives, or the node plus its children's costs) decides
+where subtrees become leaves. Top down, the
 kept nodes are numbered with the two children of a node next to each other, and each
 leaf's primitives are listed in prim_index. Both sweeps take one pass per level.
 """
@@ -28,10 +27,78 @@ OPTIMIZERS = ("none", "treelet")
 """What may follow a device builder's hierarchy: nothing, or treelet restructuring (treelet.py)."""
 
 
-def _half_area(t, lo, hi):
+def half_area64(t, lo, hi):
+    """Half surface areas of boxes, in float64 (sums of unnormalised costs cannot overflow)."""
     e = t.Array3f(dr.maximum(hi - lo, 0.0))
     e64 = [t.Float64(e[k]) for k in range(3)]
     return e64[0] * e64[1] + e64[2] * (e64[0] + e64[1])
+
+
+class Nodes:
+    """Per node of a hierarchy over n primitives (inner 0..n-2, primitive k at n - 1 + k):
+    box, primitive count and SAH cost (in ``cost_type``, areas from ``area``), and the parent
+    of each node; the primitives' entries filled in, the inner ones by ``refit``."""
+
+    def __init__(self, t, left, right, lo, hi, sah, max_leaf_size: int, area, cost_type):
+        n = len(lo.x)
+        total = 2 * n - 1
+        prims = n - 1 + dr.arange(t.UInt32, n)
+        self.t, self.n, self.left, self.right = t, n, left, right
+        self.sah, self.max_leaf_size, self.area = sah, max_leaf_size, area
+        self.lo, self.hi = dr.zeros(t.Float, 3 * total), dr.zeros(t.Float, 3 * total)
+        dr.scatter(self.lo, lo, prims)
+        dr.scatter(self.hi, hi, prims)
+        self.cnt = dr.zeros(t.UInt32, total)
+        dr.scatter(self.cnt, 1, prims)
+        self.cost = dr.zeros(cost_type, total)
+        dr.scatter(self.cost, sah.leaf(area(t, lo, hi), 1), prims)
+        self.parent = dr.zeros(t.UInt32, total)
+        k = dr.arange(t.UInt32, n - 1)
+        dr.scatter(self.parent, k, left)
+        dr.scatter(self.parent, k, right)
+        dr.eval(self.lo, self.hi, self.cnt, self.cost, self.parent)
+
+    def bottom_up(self):
+        """The inner nodes, pass by pass (UInt32 arrays), each after both its children:
+        the nodes finished in the previous pass bump a counter of their parent, and the
+        parents whose second child arrived form the next pass (Karras 2012's atomic counters,
+        with a pass boundary instead of a memory fence)."""
+        t = self.t
+        arrivals = dr.zeros(t.UInt32, self.n - 1)
+        frontier = self.n - 1 + dr.arange(t.UInt32, self.n)
+        while True:
+            up = dr.gather(t.UInt32, self.parent, frontier)
+            old = dr.scatter_inc(arrivals, up)
+            dr.eval(old)
+            p = dr.gather(t.UInt32, up, dr.compress(old == 1))
+            if len(p) == 0:
+                if not (len(frontier) == 1 and frontier.numpy()[0] == 0):
+                    raise RuntimeError("the device builder's hierarchy is not a tree "
+                                       "(a node has no finished parent)")
+                return
+            yield p
+            frontier = p
+
+    def refit(self, p):
+        """Box, count and SAH cost of nodes ``p`` from their children's, written; returns
+        (children, whether each node is best as a leaf). The values are evaluated before they
+        are written, so that no pending read holds the arrays (a scatter would copy them)."""
+        t, sah = self.t, self.sah
+        l, r = dr.gather(t.UInt32, self.left, p), dr.gather(t.UInt32, self.right, p)
+        plo = dr.minimum(dr.gather(t.Array3f, self.lo, l), dr.gather(t.Array3f, self.lo, r))
+        phi = dr.maximum(dr.gather(t.Array3f, self.hi, l), dr.gather(t.Array3f, self.hi, r))
+        cost_type = type(self.cost)
+        pcnt = dr.gather(t.UInt32, self.cnt, l) + dr.gather(t.UInt32, self.cnt, r)
+        area = self.area(t, plo, phi)
+        split = sah.inner(area, dr.gather(cost_type, self.cost, l) + dr.gather(cost_type, self.cost, r))
+        whole = sah.leaf(area, cost_type(pcnt))
+        leaf = (pcnt <= self.max_leaf_size) & (whole <= split)
+        vals = plo, phi, pcnt, dr.select(leaf, whole, split)
+        dr.eval(*vals, leaf, l, r)
+        for target, value in zip((self.lo, self.hi, self.cnt, self.cost), vals):
+            dr.scatter(target, value, p)
+        dr.eval(self.lo, self.hi, self.cnt, self.cost)
+        return l, r, leaf
 
 
 def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, node_cost: float,
@@ -40,65 +107,21 @@ def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, no
     and the binary hierarchy ``left``, ``right`` (UInt32, n - 1 each; see module)."""
     t = device_types()
     n = len(ids)
-    total = 2 * n - 1
-    node = dr.arange(t.UInt32, total)
-    inner = node < n - 1
-    nlo = dr.zeros(t.Float, 3 * total)
-    nhi = dr.zeros(t.Float, 3 * total)
-    dr.scatter(nlo, lo, n - 1 + dr.arange(t.UInt32, n))
-    dr.scatter(nhi, hi, n - 1 + dr.arange(t.UInt32, n))
-    cnt = dr.select(inner, 0, t.UInt32(1))
+    nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, half_area64, t.Float64)
+    inner = dr.arange(t.UInt32, 2 * n - 1) < n - 1
     size = dr.select(inner, 0, t.UInt32(1))
-    cost = dr.zeros(t.Float64, total)
-    dr.scatter(cost, triangle_cost * _half_area(t, lo, hi), n - 1 + dr.arange(t.UInt32, n))
-    as_leaf = dr.select(inner, False, True)
-    parent = dr.zeros(t.UInt32, total)
-    k = dr.arange(t.UInt32, n - 1)
-    dr.scatter(parent, k, left)
-    dr.scatter(parent, k, right)
-    arrivals = dr.zeros(t.UInt32, n - 1)
-    dr.eval(nlo, nhi, cnt, size, cost, as_leaf, parent, arrivals)
-
-    frontier = n - 1 + dr.arange(t.UInt32, n)
-    while len(frontier) > 1 or (len(frontier) == 1 and frontier.numpy()[0] != 0):
-        up = dr.gather(t.UInt32, parent, frontier)
-        old = dr.scatter_inc(arrivals, up)
-        dr.eval(old)
-        p = dr.gather(t.UInt32, up, dr.compress(old == 1))
-        plo, phi, pcnt, pcost, leaf, psize = _parents(t, p, left, right, nlo, nhi, cnt, cost, size,
-                                                      max_leaf_size, node_cost, triangle_cost)
-        dr.scatter(nlo, plo, p)
-        dr.scatter(nhi, phi, p)
-        dr.scatter(cnt, pcnt, p)
-        dr.scatter(cost, pcost, p)
+    as_leaf = ~inner
+    dr.eval(size, as_leaf)
+    for p in nodes.bottom_up():
+        l, r, leaf = nodes.refit(p)
+        psize = dr.select(leaf, 1, 1 + dr.gather(t.UInt32, size, l) + dr.gather(t.UInt32, size, r))
+        dr.eval(psize)
         dr.scatter(as_leaf, leaf, p)
         dr.scatter(size, psize, p)
-        dr.eval(nlo, nhi, cnt, cost, as_leaf, size)
-        frontier = p
-        if len(p) == 0:
-            raise RuntimeError("the device builder's hierarchy is not a tree (a node has no finished parent)")
-
+        dr.eval(as_leaf, size)
     n_out = int(size.numpy()[0])
-    out = _emit(t, n, n_out, left, right, ids, nlo, nhi, cnt, size, as_leaf, progress)
+    out = _emit(t, n, n_out, left, right, ids, nodes.lo, nodes.hi, nodes.cnt, size, as_leaf, progress)
     out.n_triangles = n_triangles
-    return out
-
-
-def _parents(t, p, left, right, nlo, nhi, cnt, cost, size, max_leaf_size, node_cost, triangle_cost):
-    """Box, count, SAH cost, leaf choice and kept-subtree size of nodes ``p`` from their
-    children's, evaluated (so that no pending read holds the node arrays while they are
-    written: a scatter would then copy them)."""
-    l, r = dr.gather(t.UInt32, left, p), dr.gather(t.UInt32, right, p)
-    plo = dr.minimum(dr.gather(t.Array3f, nlo, l), dr.gather(t.Array3f, nlo, r))
-    phi = dr.maximum(dr.gather(t.Array3f, nhi, l), dr.gather(t.Array3f, nhi, r))
-    pcnt = dr.gather(t.UInt32, cnt, l) + dr.gather(t.UInt32, cnt, r)
-    area = _half_area(t, plo, phi)
-    split = node_cost * area + dr.gather(t.Float64, cost, l) + dr.gather(t.Float64, cost, r)
-    whole = triangle_cost * t.Float64(pcnt) * area
-    leaf = (pcnt <= max_leaf_size) & (whole <= split)
-    psize = dr.select(leaf, 1, 1 + dr.gather(t.UInt32, size, l) + dr.gather(t.UInt32, size, r))
-    out = plo, phi, pcnt, dr.select(leaf, whole, split), leaf, psize
-    dr.eval(*out)
     return out
 
 

@@ -17,6 +17,8 @@ import drjit as dr
 
 from ..kernels.syntax import syntax
 from .device_prims import device_types
+from .device_tree import Nodes
+from .sah import SahCost
 
 TREELET_SIZE = 7
 """Leaves per treelet (the paper's 7: 2^7 subsets per dynamic programme)."""
@@ -192,71 +194,34 @@ def optimize(left, right, lo, hi, *, iterations: int = 3, size: int = TREELET_SI
     ``iterations`` sweeps of treelet restructuring (see module)."""
     t = device_types()
     n = len(lo.x)
-    total = 2 * n - 1
     left, right = t.UInt32(left), t.UInt32(right)
-    prims = n - 1 + dr.arange(t.UInt32, n)
     extent = dr.maximum(dr.maximum(dr.max(hi.x) - dr.min(lo.x), dr.max(hi.y) - dr.min(lo.y)),
                         dr.max(hi.z) - dr.min(lo.z))
     scale = dr.select(extent > 0, 1.0 / extent, 1.0)
     dr.make_opaque(scale)
     n_inner_nodes = dr.opaque(t.UInt32, n - 1)
+    area = lambda t, lo, hi: _half_area(t, lo, hi, scale)
     for it in range(iterations):
-        nlo, nhi = dr.zeros(t.Float, 3 * total), dr.zeros(t.Float, 3 * total)
-        dr.scatter(nlo, lo, prims)
-        dr.scatter(nhi, hi, prims)
-        ncnt = dr.zeros(t.UInt32, total)
-        dr.scatter(ncnt, 1, prims)
-        ncost = dr.zeros(t.Float, total)
-        dr.scatter(ncost, triangle_cost * _half_area(t, lo, hi, scale), prims)
-        parent = dr.zeros(t.UInt32, total)
-        k = dr.arange(t.UInt32, n - 1)
-        dr.scatter(parent, k, left)
-        dr.scatter(parent, k, right)
-        arrivals = dr.zeros(t.UInt32, n - 1)
-        dr.eval(nlo, nhi, ncnt, ncost, parent, arrivals)
-        frontier = prims
-        while True:
-            up = dr.gather(t.UInt32, parent, frontier)
-            old = dr.scatter_inc(arrivals, up)
-            dr.eval(old)
-            p = dr.gather(t.UInt32, up, dr.compress(old == 1))
-            if len(p) == 0:
-                break
-            _refit(t, p, left, right, nlo, nhi, ncnt, ncost, scale, max_leaf_size, node_cost, triangle_cost)
-            roots = dr.gather(t.UInt32, p, dr.compress(dr.gather(t.UInt32, ncnt, p) >= size))
-            if len(roots):
-                out = restructure(roots, n_inner_nodes, left, right, nlo, nhi, ncnt, ncost, scale, size,
-                                  max_leaf_size, node_cost, triangle_cost)
-                dr.eval(*out)
-                node, o_left, o_right, o_lo, o_hi, o_cnt, o_cost, used = out
-                sel = dr.compress(used)
-                node = dr.gather(t.UInt32, node, sel)
-                vals = (dr.gather(t.UInt32, o_left, sel), dr.gather(t.UInt32, o_right, sel),
-                        dr.gather(t.Array3f, o_lo, sel), dr.gather(t.Array3f, o_hi, sel),
-                        dr.gather(t.UInt32, o_cnt, sel), dr.gather(t.Float, o_cost, sel))
-                dr.eval(node, *vals)
-                for target, value in zip((left, right, nlo, nhi, ncnt, ncost), vals):
-                    dr.scatter(target, value, node)
-                dr.eval(left, right, nlo, nhi, ncnt, ncost)
-            frontier = p
+        nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, area, t.Float)
+        for p in nodes.bottom_up():
+            nodes.refit(p)
+            roots = dr.gather(t.UInt32, p, dr.compress(dr.gather(t.UInt32, nodes.cnt, p) >= size))
+            if not len(roots):
+                continue
+            out = restructure(roots, n_inner_nodes, left, right, nodes.lo, nodes.hi, nodes.cnt, nodes.cost, scale,
+                              size, max_leaf_size, node_cost, triangle_cost)
+            dr.eval(*out)
+            node, o_left, o_right, o_lo, o_hi, o_cnt, o_cost, used = out
+            sel = dr.compress(used)
+            node = dr.gather(t.UInt32, node, sel)
+            vals = (dr.gather(t.UInt32, o_left, sel), dr.gather(t.UInt32, o_right, sel),
+                    dr.gather(t.Array3f, o_lo, sel), dr.gather(t.Array3f, o_hi, sel),
+                    dr.gather(t.UInt32, o_cnt, sel), dr.gather(t.Float, o_cost, sel))
+            dr.eval(node, *vals)
+            targets = (left, right, nodes.lo, nodes.hi, nodes.cnt, nodes.cost)
+            for target, value in zip(targets, vals):
+                dr.scatter(target, value, node)
+            dr.eval(*targets)
         if progress is not None:
             progress(it + 1, iterations)
     return left, right
-
-
-def _refit(t, p, left, right, nlo, nhi, ncnt, ncost, scale, max_leaf_size, node_cost, triangle_cost):
-    """Box, count and SAH cost of nodes ``p`` from their children's (evaluated before the
-    writes, so that no pending read holds the arrays)."""
-    l, r = dr.gather(t.UInt32, left, p), dr.gather(t.UInt32, right, p)
-    plo = dr.minimum(dr.gather(t.Array3f, nlo, l), dr.gather(t.Array3f, nlo, r))
-    phi = dr.maximum(dr.gather(t.Array3f, nhi, l), dr.gather(t.Array3f, nhi, r))
-    pcnt = dr.gather(t.UInt32, ncnt, l) + dr.gather(t.UInt32, ncnt, r)
-    area = _half_area(t, plo, phi, scale)
-    split = node_cost * area + dr.gather(t.Float, ncost, l) + dr.gather(t.Float, ncost, r)
-    whole = triangle_cost * t.Float(pcnt) * area
-    cost = dr.select((pcnt <= max_leaf_size) & (whole <= split), whole, split)
-    vals = plo, phi, pcnt, cost
-    dr.eval(*vals)
-    for target, value in zip((nlo, nhi, ncnt, ncost), vals):
-        dr.scatter(target, value, p)
-    dr.eval(nlo, nhi, ncnt, ncost)
