@@ -113,7 +113,7 @@ scenes = st.fixed_dictionaries({
     "offset": st.sampled_from([0.0, 0.0, 1e3, 1e5]),
     "scale": st.sampled_from([1e-3, 1.0, 1e3]),
     "anisotropic": st.booleans(),
-    "builder": st.sampled_from(["sah", "sweep", "sbvh"]),
+    "builder": st.sampled_from(["sah", "sweep", "sbvh", "lbvh", "ploc", "lbvh+treelet", "ploc+treelet"]),
 })
 
 
@@ -121,6 +121,8 @@ scenes = st.fixed_dictionaries({
 @given(scene=scenes)
 @example(scene=dict(n=1, seed=1, offset=0.0, scale=1.0, anisotropic=False, builder="sah"))
 @example(scene=dict(n=30, seed=2, offset=1e5, scale=1.0, anisotropic=True, builder="sbvh"))
+@example(scene=dict(n=30, seed=3, offset=1e3, scale=1e-3, anisotropic=True, builder="ploc+treelet"))
+@example(scene=dict(n=17, seed=4, offset=0.0, scale=1e3, anisotropic=False, builder="lbvh"))
 @pytest.mark.slow
 def test_random_and_hostile_analytic_scenes_agree_with_float64(scene):
     rng = np.random.default_rng(scene["seed"])

@@ -164,7 +164,7 @@ scenes = st.fixed_dictionaries({
     "instances": st.integers(1, 40),
     "seed": st.integers(0, 2 ** 31),
     "offset": st.sampled_from([0.0, 0.0, 1e3, 1e5]),
-    "builder": st.sampled_from(["sah", "sweep", "sbvh"]),
+    "builder": st.sampled_from(["sah", "sweep", "sbvh", "lbvh", "ploc", "lbvh+treelet", "ploc+treelet"]),
     "top": st.booleans(),
 })
 
@@ -173,6 +173,8 @@ scenes = st.fixed_dictionaries({
 @given(scene=scenes)
 @example(scene=dict(instances=1, seed=1, offset=0.0, builder="sah", top=False))
 @example(scene=dict(instances=40, seed=2, offset=1e5, builder="sbvh", top=True))
+@example(scene=dict(instances=30, seed=3, offset=1e3, builder="ploc+treelet", top=True))
+@example(scene=dict(instances=12, seed=4, offset=0.0, builder="lbvh", top=False))
 @pytest.mark.slow
 def test_random_instanced_scenes_agree_with_float64(scene):
     rng = np.random.default_rng(scene["seed"])
