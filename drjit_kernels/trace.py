@@ -17,6 +17,7 @@ from .precision import WOOP_MAX_RATIO
 from .rays.buffers import Hits, Rays
 from .kernels.cwbvh8 import trace_cwbvh8
 from .kernels.if_if import trace_if_if
+from .kernels.packet import trace_packet
 from .kernels.while_while import trace_while_while
 
 
@@ -55,6 +56,10 @@ def check_accel(accel, cfg: TraversalConfig):
         raise ValueError(f"TraversalConfig.postpone={cfg.postpone} does not apply to a scene with instances: a "
                          "parked leaf would have to remember whether it belongs to the top level or to an "
                          "instance; use postpone=0")
+    if cfg.packet > 1 and (getattr(accel, "prims", None) is not None or getattr(accel, "instances", None) is not None):
+        raise ValueError(f"TraversalConfig.packet={cfg.packet} traces triangle-only scenes; this one has "
+                         f"{'instances' if getattr(accel, 'instances', None) is not None else 'analytic primitives'}"
+                         ": use packet=1")
     if accel.depth > cfg.stack_size - 1:
         raise ValueError(f"the {accel.layout} BVH has depth {accel.depth}, too deep for stack_size={cfg.stack_size} "
                          f"(needs stack_size >= {accel.depth + 1})")
@@ -95,7 +100,8 @@ def resolve_test(cfg: TraversalConfig, accel) -> TraversalConfig:
 def launch(accel, prepared, cfg: TraversalConfig, any_hit: bool, stats: bool = False):
     """The trace kernel alone, in one ``dr.eval``: (hitT, hitAddr, counters) per ray."""
     cfg = resolve_test(cfg, accel)
-    out = KERNELS[cfg.layout, cfg.loop](accel, prepared, cfg, any_hit, stats)
+    kernel = trace_packet if cfg.packet > 1 else KERNELS[cfg.layout, cfg.loop]
+    out = kernel(accel, prepared, cfg, any_hit, stats)
     dr.eval(out)
     return out
 

@@ -61,9 +61,15 @@ def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True, prims=None, ins
 
 
 def _triangle(cfg, buf, slot, r0, ray, hitT, active):
-    Array3f = backend().Array3f
     r1 = fetch4(buf, slot + 1, active)
     r2 = fetch4(buf, slot + 2, active)
+    return test_record(cfg, r0, r1, r2, ray, hitT)
+
+
+def test_record(cfg, r0, r1, r2, ray, hitT):
+    """(hit, t) of ``ray`` against the triangle record fetched as ``r0, r1, r2`` (Woop rows
+    for ``woop``, else vertices) with the configured test."""
+    Array3f = backend().Array3f
     if cfg.triangle_test == "woop":
         hit, t, _, _ = intersect_woop(r0, r1, r2, ray.o, ray.d, ray.tmin, hitT)
         return hit, t

@@ -1,0 +1,153 @@
+"""Packet traversal on the bvh2 layout (Wald, Slusallek, Benthin, Wagner 2001; Günther,
+Popov, Seidel, Slusallek 2007 for the GPU form with one shared stack): a lane traces
+``cfg.packet`` = K rays that are consecutive in the ray order (2D Morton order for
+primary rays, the 6D-sorted order for secondary ones), with one stack, one node fetch and
+one traversal decision per step.
+
+At an inner node each of the K rays tests both child boxes against its own t interval
+(its closest hit so far: a ray whose bound excludes a box does not count for it); the
+packet goes into a child that any active ray hits, the nearer first as the first active
+ray sees them, and pushes the other. At a leaf every record is fetched once and tested
+against all K rays. Any-hit: a ray that has found its hit drops out, and the packet ends
+when none is left. Per-ray hitT, hit records and (from trace.finish_hits) ids, u, v are
+those of per-ray traversal; counters are the packet's, charged to each of its rays, plus
+``packet_rays``: the active rays that hit each visited inner node (the packet analogue of
+the paper's SIMD efficiency is packet_rays / (K * inner_nodes)).
+
+Per-lane state is K copies of the ray and its hit, updated with selects (never a list
+item rebound inside a conditional: Dr.Jit's symbolic ``if`` would apply it to every lane).
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+
+from ..backend import backend
+from ..layout.fetch import fetch4
+from ..layout.woop import TERMINATOR_BITS
+from ..precision import CONSERVATIVE_BOX_TESTS
+from .inputs import kernel_inputs
+from .lane_state import ENTRYPOINT_SENTINEL, RayState
+from .node_bvh2 import new_stack, pop, push, visit_node
+from .persistent import load_ray
+from .ray_box import intersect_children
+from .syntax import syntax
+from .triangle import test_record
+
+#: the counters of a packet kernel (lane_state.COUNTERS plus the rays that hit each node).
+PACKET_COUNTERS = ("inner_nodes", "leaves", "triangle_tests", "iterations", "packet_rays")
+
+
+@syntax
+def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
+    """(hitT, hitAddr, counters, None) per ray, as the per-ray kernels (see module)."""
+    t = backend()
+    Int32, UInt32 = t.Int32, t.UInt32
+    K = cfg.packet
+    nodes, buf, _, _, _ = kernel_inputs(accel, cfg, visit_node)
+    n = dr.width(rays[3])
+    lanes = (n + K - 1) // K
+    lane = dr.arange(UInt32, lanes)
+    ray, hitT, hitAddr, active = [], [], [], []
+    for j in range(K):
+        index = lane * K + j
+        r = RayState(**dict(zip(RayState.DRJIT_STRUCT, load_ray(rays, index, index < n, cfg.triangle_test))))
+        ray.append(r)
+        hitT.append(t.Float(r.tmax))
+        hitAddr.append(dr.full(Int32, -1, lanes))
+        active.append(t.Bool(r.valid))
+    conservative = cfg.triangle_test in CONSERVATIVE_BOX_TESTS
+    anyActive = active[0]
+    for j in range(1, K):
+        anyActive = anyActive | active[j]
+
+    stack = new_stack(cfg)
+    stackPtr = dr.zeros(UInt32, lanes)
+    stack[stackPtr] = dr.full(Int32, ENTRYPOINT_SENTINEL, lanes)
+    nodeAddr = dr.select(anyActive, Int32(0), ENTRYPOINT_SENTINEL)
+    triAddr = dr.zeros(Int32, lanes)
+    inLeaf = dr.zeros(t.Bool, lanes)
+    count = [dr.zeros(UInt32, lanes) for _ in PACKET_COUNTERS] if stats else None
+
+    while nodeAddr != ENTRYPOINT_SENTINEL:
+        # Inner nodes: one fetch, K box tests, one decision.
+        while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
+            addr = UInt32(nodeAddr)
+            n0, n1, n2, n3 = (fetch4(nodes, addr + k) for k in range(4))
+            hit0 = dr.zeros(t.Bool, lanes)
+            hit1 = dr.zeros(t.Bool, lanes)
+            key0 = dr.full(t.Float, dr.inf, lanes)
+            key1 = dr.full(t.Float, dr.inf, lanes)
+            first = dr.zeros(t.Bool, lanes)
+            rays_in = dr.zeros(UInt32, lanes)
+            for j in range(K):
+                c0min, c0max, c1min, c1max = intersect_children(
+                    n0, n1, n2, ray[j].idir, ray[j].ood, ray[j].tmin, hitT[j], cfg.int_minmax,
+                    ray[j].o if conservative else None)
+                h0 = active[j] & (c0max >= c0min)
+                h1 = active[j] & (c1max >= c1min)
+                take = active[j] & ~first
+                key0 = dr.select(take, dr.select(h0, c0min, dr.inf), key0)
+                key1 = dr.select(take, dr.select(h1, c1min, dr.inf), key1)
+                first = first | active[j]
+                hit0 = hit0 | h0
+                hit1 = hit1 | h1
+                if stats:
+                    rays_in = rays_in + UInt32(h0 | h1)
+            child0 = dr.reinterpret_array(Int32, n3.x)
+            child1 = dr.reinterpret_array(Int32, n3.y)
+            both = hit0 & hit1
+            swap = both & (key1 < key0)
+            if ~hit0 & ~hit1:
+                nodeAddr, stackPtr = pop(stack, stackPtr)
+            else:
+                nodeAddr = dr.select(hit0 & ~swap, child0, child1)
+                if both:
+                    stackPtr = push(stack, stackPtr, dr.select(swap, child0, child1))
+            if stats:
+                count = [count[0] + 1, count[1], count[2], count[3] + 1, count[4] + rays_in]
+
+        # Leaves: each record fetched once and tested against every active ray.
+        while nodeAddr < 0:
+            if ~inLeaf:
+                triAddr = ~nodeAddr
+                inLeaf = dr.full(t.Bool, True, lanes)
+                if stats:
+                    count = [count[0], count[1] + 1, count[2], count[3], count[4]]
+            slot = UInt32(triAddr)
+            r0 = fetch4(buf, slot)
+            terminator = dr.reinterpret_array(UInt32, r0.x) == TERMINATOR_BITS
+            r1 = fetch4(buf, slot + 1, ~terminator)
+            r2 = fetch4(buf, slot + 2, ~terminator)
+            found = dr.zeros(t.Bool, lanes)
+            newT, newAddr, newActive = [], [], []
+            for j in range(K):
+                h, tt = test_record(cfg, r0, r1, r2, ray[j], hitT[j])
+                h = h & active[j] & ~terminator
+                newT.append(dr.select(h, tt, hitT[j]))
+                newAddr.append(dr.select(h, triAddr, hitAddr[j]))
+                newActive.append(active[j] & ~h if any_hit else active[j])
+                found = found | newActive[j]
+            hitT, hitAddr, active = newT, newAddr, newActive
+            if stats:
+                count = [count[0], count[1], count[2] + dr.select(terminator, 0, 1), count[3] + 1, count[4]]
+            if terminator | ~found:
+                inLeaf = dr.zeros(t.Bool, lanes)
+                nodeAddr, stackPtr = pop(stack, stackPtr)
+                if ~found:
+                    nodeAddr = Int32(ENTRYPOINT_SENTINEL)
+            else:
+                triAddr = triAddr + 3
+
+    outT = dr.zeros(t.Float, n)
+    outAddr = dr.zeros(Int32, n)
+    outCount = [dr.zeros(UInt32, n) for _ in PACKET_COUNTERS] if stats else None
+    for j in range(K):
+        index = lane * K + j
+        mine = index < n
+        dr.scatter(outT, hitT[j], index, mine)
+        dr.scatter(outAddr, hitAddr[j], index, mine)
+        if stats:
+            for buf_c, c in zip(outCount, count):
+                dr.scatter(buf_c, c, index, mine)
+    return outT, outAddr, dict(zip(PACKET_COUNTERS, outCount)) if stats else None, None
