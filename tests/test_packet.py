@@ -1,0 +1,85 @@
+"""Packet traversal (kernels/packet.py, TraversalConfig.packet): per-ray hits equal to float64
+brute force and to the per-ray kernel, closest and any hit, with invalid rays and partial
+packets mixed in; the configurations it refuses, with the reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from travlab import drjit_kernels as dk
+from travlab.drjit_kernels.build.analytic import SPHERE, AnalyticPrims
+
+from checks import rays, soup
+from oracle import unexplained_mismatches
+
+
+def scene(kind):
+    if kind == "soup":
+        return soup(31)
+    if kind == "degenerate":
+        return soup(32, m=500, degenerate=40, coplanar=60)
+    v, f = soup(33, m=600, spread=0.05)
+    return (v + np.float32(1e4)).astype(np.float32), f            # far from the origin
+
+
+@pytest.mark.parametrize("K", [4, 8, 16])
+@pytest.mark.parametrize("kind", ["soup", "degenerate", "far"])
+@pytest.mark.parametrize("test", ["woop", "moller_trumbore", "watertight"])
+def test_packets_hit_what_brute_force_hits(K, kind, test):
+    v, f = scene(kind)
+    o, d = rays(K + 100, 2003, v)                     # 2003 rays: the last packet is partial
+    d[::97] = 0.0                                     # invalid rays inside packets
+    o[5::101] = np.nan
+    bvh = dk.build(v, f, cache=False)
+    acc = dk.pack(bvh)
+    r = dk.Rays.from_numpy(o, d)
+    cfg = f"baseline:packet={K}:triangle_test={test}"
+    h = dk.trace(acc, r, cfg).numpy()
+    bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])
+    assert len(bad) == 0, f"{len(bad)} rays differ from brute force, e.g. {bad[:5]}"
+    per_ray = dk.trace(acc, r, f"baseline:triangle_test={test}").numpy()
+    assert np.array_equal(h["hit"], per_ray["hit"]) and np.array_equal(h["t"], per_ray["t"])
+    assert h["hit"].sum() > 50 and not h["hit"][::97].any()
+    a = dk.trace(acc, r, cfg, any_hit=True).numpy()
+    assert np.array_equal(a["hit"], per_ray["hit"])
+    with_t = dk.Rays.from_numpy(o, d, 0.0, np.where(per_ray["hit"], per_ray["t"] * 0.999, 1.0))
+    shadow = dk.trace(acc, with_t, cfg, any_hit=True).numpy()
+    assert not shadow["hit"][per_ray["hit"]].any()    # tmax before the closest hit: occluded by nothing
+
+
+def test_packet_counters():
+    v, f = soup(34)
+    o, d = rays(34, 1600, v)
+    acc = dk.pack(dk.build(v, f, cache=False))
+    h = dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline:packet=8", stats=True)
+    s = {k: np.array(x) for k, x in h.stats.items()}
+    assert set(s) == {"inner_nodes", "leaves", "triangle_tests", "iterations", "packet_rays"}
+    # Each ray is charged its packet's work: equal within a packet, at least a ray's own.
+    assert (s["inner_nodes"].reshape(-1, 8) == s["inner_nodes"].reshape(-1, 8)[:, :1]).all()
+    one = dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline", stats=True)
+    assert (s["inner_nodes"] >= np.array(one.stats["inner_nodes"])).all()
+    share = s["packet_rays"].reshape(-1, 8)[:, 0] / (8 * s["inner_nodes"].reshape(-1, 8)[:, 0])
+    assert 0.0 < share.min() and share.max() <= 1.0
+
+
+@pytest.mark.parametrize("spec, match", [
+    ("baseline:packet=3", "packet=3 is invalid; valid values: 1, 4, 8, 16"),
+    ("baseline:packet=4:layout=cwbvh8", "packet=4 is built for layout='bvh2'"),
+    ("kepler:packet=8", "packet=8 is built for layout='bvh2', loop='while_while', postpone=0"),
+    ("baseline:packet=4:loop=if_if", "use packet=1 with layout='bvh2', loop='if_if'"),
+    ("baseline:packet=16:persistent=true", "persistent=true"),
+])
+def test_configurations_packets_refuse(spec, match):
+    from travlab.drjit_kernels.config import parse_config_spec
+    with pytest.raises(ValueError, match=match):
+        parse_config_spec(spec)
+
+
+def test_packets_refuse_analytic_primitives():
+    v, f = soup(35, m=50)
+    prims = AnalyticPrims(kind=np.array([SPHERE]), to_world=np.eye(4)[None, :3, :] * 0.1)
+    acc = dk.pack(dk.build(v, f, analytic=prims, cache=False))
+    o, d = rays(35, 64, v)
+    with pytest.raises(ValueError, match="packet=4 traces triangle-only scenes; this one has analytic"):
+        dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline:packet=4")
