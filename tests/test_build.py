@@ -408,7 +408,8 @@ def test_invalid_input(vertices, faces, match):
 
 def test_unknown_builder():
     v, f = random_soup(4)
-    with pytest.raises(ValueError, match=r"'nope'.*valid builders: lbvh, ploc, sah, sbvh, sweep"):
+    valid = r"lbvh, lbvh\+treelet, ploc, ploc\+treelet, sah, sbvh, sweep"
+    with pytest.raises(ValueError, match=rf"'nope'.*valid builders: {valid}"):
         build(v, f, builder="nope", cache=False)
 
 
