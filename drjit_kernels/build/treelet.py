@@ -67,22 +67,11 @@ def restructure(roots, n_inner_nodes, left, right, nlo, nhi, ncnt, ncost, scale,
     cost = dr.alloc_local(t.Float, 1 << size)
     part = dr.alloc_local(t.UInt32, 1 << size)
 
-    # The treelet: the root's children, then the largest-area inner leaf opened, repeatedly.
-    m = dr.zeros(t.UInt32, w)
-    inner[dr.zeros(t.UInt32, w)] = roots
-    k = dr.zeros(t.UInt32, w)
-    while k < 2:
-        node = dr.select(k == 0, dr.gather(t.UInt32, left, roots), dr.gather(t.UInt32, right, roots))
-        b_lo, b_hi = dr.gather(t.Array3f, nlo, node), dr.gather(t.Array3f, nhi, node)
-        leaf[m] = node
-        l_lo[0][m], l_lo[1][m], l_lo[2][m] = b_lo.x, b_lo.y, b_lo.z
-        l_hi[0][m], l_hi[1][m], l_hi[2][m] = b_hi.x, b_hi.y, b_hi.z
-        l_area[m] = dr.select(node < n_inner_nodes, _half_area(t, b_lo, b_hi, scale), -1.0)
-        l_cnt[m] = dr.gather(t.UInt32, ncnt, node)
-        l_cost[m] = dr.gather(t.Float, ncost, node)
-        m += 1
-        k += 1
-    n_inner = dr.full(t.UInt32, 1, w)
+    # The treelet: the root alone, opened first, then the largest-area inner leaf, repeatedly.
+    m = dr.full(t.UInt32, 1, w)
+    leaf[dr.zeros(t.UInt32, w)] = roots
+    l_area[dr.zeros(t.UInt32, w)] = dr.full(t.Float, dr.inf, w)
+    n_inner = dr.zeros(t.UInt32, w)
     growing = dr.full(t.Bool, True, w)
     while growing & (m < size):
         best = dr.zeros(t.UInt32, w)
