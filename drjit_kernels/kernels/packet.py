@@ -139,15 +139,18 @@ def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
             else:
                 triAddr = triAddr + 3
 
-    outT = dr.zeros(t.Float, n)
-    outAddr = dr.zeros(Int32, n)
-    outCount = [dr.zeros(UInt32, n) for _ in PACKET_COUNTERS] if stats else None
-    for j in range(K):
-        index = lane * K + j
-        mine = index < n
-        dr.scatter(outT, hitT[j], index, mine)
-        dr.scatter(outAddr, hitAddr[j], index, mine)
-        if stats:
-            for buf_c, c in zip(outCount, count):
-                dr.scatter(buf_c, c, index, mine)
+    # The loop once (its K outputs per lane evaluated together), then ray i = lane * K + j
+    # picks its values: scattering the K outputs one after another into one array would
+    # evaluate the loop once per scatter.
+    dr.eval(hitT, hitAddr, count)
+    i = dr.arange(UInt32, n)
+    owner, j = i // K, i % K
+    outCount = None
+    outT = dr.gather(t.Float, hitT[K - 1], owner)
+    outAddr = dr.gather(Int32, hitAddr[K - 1], owner)
+    for k in range(K - 1):
+        outT = dr.select(j == k, dr.gather(t.Float, hitT[k], owner), outT)
+        outAddr = dr.select(j == k, dr.gather(Int32, hitAddr[k], owner), outAddr)
+    if stats:
+        outCount = [dr.gather(UInt32, c, owner) for c in count]
     return outT, outAddr, dict(zip(PACKET_COUNTERS, outCount)) if stats else None, None
