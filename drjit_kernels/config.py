@@ -51,7 +51,7 @@ class TraversalConfig:
                               "for the scene, else moller_trumbore (README, Limits)")
     stack_size: int = flag(64, tune=False, doc="per-lane traversal stack entries (2..1024); "
                            "the tree's depth must fit")
-    packet: int = flag(1, (1, 4, 8, 16), tune=False, doc="rays per lane: 1, per-ray traversal; K > 1, "
+    packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(bvh2, while_while)")
 
