@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine, in one call: the device builders checked and timed on cuda_ad_rgb
 # (tools/gpu_device_build.py), then travlab bench on hall:2M per builder and layout, then
-# hall:20M end to end (generation first, untimed; then the bench's wall time), OptiX beside.
+# hall:20M end to end (generation first, untimed; then the bench's wall time), OptiX beside;
+# last, packets against per-ray traversal on the benchmark scenes (the 2009 paper's question).
 # Each step has its own time limit, so what finished comes back even if a later one does not.
 #   tools/gpu_builders.sh WHEELS_DIR SCENES_DIR OUT_DIR
 set -uo pipefail
@@ -19,3 +20,5 @@ start=$(date +%s)
 timeout 150 tl bench hall:20M --variant cuda_ad_rgb --builder ploc --configs auto,baseline:layout=cwbvh8:int_minmax=true \
     --json "$out/bench_hall20M.json" 2>&1 | tail -8
 echo "hall:20M bench wall seconds (scene generated beforehand): $(( $(date +%s) - start ))" | tee "$out/hall20M_wall.txt"
+timeout 150 tl bench sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
+    --configs baseline,auto,baseline:packet=4,baseline:packet=8,baseline:packet=16 --json "$out/packets.json" 2>&1 | tail -12
