@@ -42,6 +42,14 @@ def backend() -> types.SimpleNamespace:
     return _active if _active is not None else set_backend("llvm")
 
 
+def plain_types() -> types.SimpleNamespace:
+    """The active backend's plain (non-AD) array types, with the 64-bit ones the device
+    builders and the device ray sort use."""
+    mod = dr.cuda if backend().name == "cuda" else dr.llvm
+    return types.SimpleNamespace(Float=mod.Float, Float64=mod.Float64, UInt32=mod.UInt32, UInt64=mod.UInt64,
+                                 Int32=mod.Int32, Bool=mod.Bool, Array3f=mod.Array3f, Array3f64=mod.Array3f64)
+
+
 def backend_of(x) -> str:
     """'cuda' or 'llvm': the backend a Dr.Jit array lives on."""
     return "cuda" if dr.backend_v(x) == dr.JitBackend.CUDA else "llvm"

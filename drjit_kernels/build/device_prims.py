@@ -9,38 +9,42 @@ with a non-finite vertex, and non-finite extra boxes, are left out.
 
 from __future__ import annotations
 
-import types
-
 import drjit as dr
 import numpy as np
 
-from ..backend import aligned, backend
+from ..backend import plain_types, upload
 
 MORTON_BITS = 21
 """Bits per axis of the Morton codes (3 x 21 = 63 of a UInt64)."""
 
 
-def device_types() -> types.SimpleNamespace:
-    """The plain (non-AD) array types of the active backend that the builders use."""
-    mod = dr.cuda if backend().name == "cuda" else dr.llvm
-    return types.SimpleNamespace(Float=mod.Float, Float64=mod.Float64, UInt32=mod.UInt32,
-                                 UInt64=mod.UInt64, Int32=mod.Int32, Bool=mod.Bool, Array3f=mod.Array3f)
+def inverse_extent(lo, hi):
+    """1 / the largest extent of the boxes' union (1 where it is empty), an opaque scalar:
+    box extents times it give areas that neither overflow nor underflow float32."""
+    extent = dr.maximum(dr.maximum(dr.max(hi.x) - dr.min(lo.x), dr.max(hi.y) - dr.min(lo.y)),
+                        dr.max(hi.z) - dr.min(lo.z))
+    scale = dr.select(extent > 0, 1.0 / extent, 1.0)
+    dr.make_opaque(scale)
+    return scale
 
 
-def _upload(t, a, dtype):
-    return dtype(aligned(np.ascontiguousarray(a).reshape(-1)))
+def scaled_half_area(lo, hi, scale):
+    """Half surface area of valid boxes (lo <= hi) with their extents times ``scale``
+    (inverse_extent: the area of any box of the scene in float32 without overflow)."""
+    e = (hi - lo) * scale
+    return e.x * e.y + e.z * (e.x + e.y)
 
 
 def primitive_boxes(vertices, faces, extra_boxes=None):
     """(ids, lo, hi): the kept primitives' ids (UInt32; triangle id < M, extra box k as M + k)
     and their boxes (Array3f), on the device."""
-    t = device_types()
+    t = plain_types()
     m = int(np.shape(faces)[0])
     ids = t.UInt32()
     lo, hi = t.Array3f(), t.Array3f()
     if m:
-        v = _upload(t, np.asarray(vertices, np.float32), t.Float)
-        f = _upload(t, np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
+        v = upload(np.asarray(vertices, np.float32), t.Float)
+        f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
         tri = dr.arange(t.UInt32, m)
         p = [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri + k)) for k in range(3)]
         finite = t.Bool(True)
@@ -56,21 +60,17 @@ def primitive_boxes(vertices, faces, extra_boxes=None):
     if e:
         b = np.asarray(extra_boxes, np.float32)
         keep = np.flatnonzero(np.isfinite(b).all(axis=0))
-        ex_lo = t.Array3f(*[_upload(t, b[k, keep], t.Float) for k in range(3)])
-        ex_hi = t.Array3f(*[_upload(t, b[3 + k, keep], t.Float) for k in range(3)])
-        ex_ids = _upload(t, (m + keep).astype(np.uint32), t.UInt32)
+        ex_lo = t.Array3f(*[upload(b[k, keep], t.Float) for k in range(3)])
+        ex_hi = t.Array3f(*[upload(b[3 + k, keep], t.Float) for k in range(3)])
+        ex_ids = upload((m + keep).astype(np.uint32), t.UInt32)
         ids, lo, hi = _concat(t, ids, ex_ids), _concat3(t, lo, ex_lo), _concat3(t, hi, ex_hi)
     dr.eval(ids, lo, hi)
     return ids, lo, hi
 
 
 def _concat(t, a, b):
-    """a followed by b (1D arrays of one type)."""
-    out = dr.zeros(type(a), len(a) + len(b))
-    if len(a):
-        dr.scatter(out, a, dr.arange(t.UInt32, len(a)))
-    dr.scatter(out, b, len(a) + dr.arange(t.UInt32, len(b)))
-    return out
+    """a followed by b (1D arrays of one type; dr.concat refuses an empty part)."""
+    return b if not dr.width(a) else dr.concat([a, b])
 
 
 def _concat3(t, a, b):
@@ -90,7 +90,7 @@ def _spread21(x):
 
 def morton_codes(lo, hi):
     """63-bit Morton codes (UInt64) of the box centres, quantised over the centres' bounds."""
-    t = device_types()
+    t = plain_types()
     c = lo * 0.5 + hi * 0.5
     code = dr.zeros(t.UInt64, len(c.x))
     scale = float((1 << MORTON_BITS) - 1)
@@ -106,11 +106,11 @@ def sorted_primitives(vertices, faces, extra_boxes=None):
     """(ids, lo, hi, codes) of the kept primitives in Morton order (ties in id order)."""
     ids, lo, hi = primitive_boxes(vertices, faces, extra_boxes)
     if len(ids) == 0:
-        return ids, lo, hi, device_types().UInt64()
+        return ids, lo, hi, plain_types().UInt64()
     codes = morton_codes(lo, hi)
     dr.eval(codes)
     perm = dr.argsort(codes)
-    t = device_types()
+    t = plain_types()
     out = (dr.gather(t.UInt32, ids, perm), dr.gather(t.Array3f, lo, perm), dr.gather(t.Array3f, hi, perm),
            dr.gather(t.UInt64, codes, perm))
     dr.eval(*out)

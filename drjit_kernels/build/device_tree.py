@@ -19,7 +19,8 @@ import drjit as dr
 import numpy as np
 
 from .bvh import BVH
-from .device_prims import device_types, sorted_primitives
+from ..backend import plain_types
+from .device_prims import sorted_primitives
 from .sah import SahCost
 from .top_down import empty_bvh
 
@@ -105,7 +106,7 @@ def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, no
            triangle_cost: float, progress=None) -> BVH:
     """The BVH over the sorted primitives ``ids`` with boxes ``lo``, ``hi`` (Array3f, n each)
     and the binary hierarchy ``left``, ``right`` (UInt32, n - 1 each; see module)."""
-    t = device_types()
+    t = plain_types()
     n = len(ids)
     nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, half_area64, t.Float64)
     inner = dr.arange(t.UInt32, 2 * n - 1) < n - 1

@@ -16,7 +16,7 @@ import drjit as dr
 
 from ..kernels.syntax import syntax
 from .bvh import BVH, MAX_DEPTH
-from .device_prims import device_types
+from ..backend import plain_types
 from .device_tree import device_build
 
 
@@ -34,7 +34,7 @@ def _delta(t, codes, n, ki, i, j):
 def radix_tree(codes, n):
     """(left, right): the two children of each of the n - 1 inner nodes of the radix tree
     over ``codes`` (UInt64, sorted), as node ids (inner k, primitive k as n - 1 + k)."""
-    t = device_types()
+    t = plain_types()
     i = dr.arange(t.Int32, n - 1)
     ki = dr.gather(t.UInt64, codes, t.UInt32(i))
     d = dr.select(_delta(t, codes, n, ki, i, i + 1) > _delta(t, codes, n, ki, i, i - 1), 1, -1)

@@ -19,14 +19,10 @@ from __future__ import annotations
 import drjit as dr
 
 from ..kernels.syntax import syntax
+from ..backend import plain_types
 from .bvh import BVH, MAX_DEPTH
-from .device_prims import device_types
+from .device_prims import inverse_extent, scaled_half_area
 from .device_tree import device_build
-
-
-def _half_area(lo, hi, scale):
-    e = (hi - lo) * scale
-    return e.x * e.y + e.z * (e.x + e.y)
 
 
 @syntax
@@ -34,7 +30,7 @@ def nearest_neighbours(c_lo, c_hi, m, radius, scale):
     """Per cluster, the index of its nearest neighbour within ``radius`` (see module); box
     extents are multiplied by ``scale`` (1 / the scene's extent), so that areas neither
     overflow nor underflow float32 at any scene scale."""
-    t = device_types()
+    t = plain_types()
     i = dr.arange(t.Int32, m)
     lo_i, hi_i = dr.gather(t.Array3f, c_lo, t.UInt32(i)), dr.gather(t.Array3f, c_hi, t.UInt32(i))
     best_area = dr.full(t.Float, float("inf"), m)
@@ -45,7 +41,7 @@ def nearest_neighbours(c_lo, c_hi, m, radius, scale):
         j = i + k
         if (k != 0) & (j >= 0) & (j < m):
             ju = t.UInt32(j)
-            area = _half_area(dr.minimum(lo_i, dr.gather(t.Array3f, c_lo, ju)),
+            area = scaled_half_area(dr.minimum(lo_i, dr.gather(t.Array3f, c_lo, ju)),
                               dr.maximum(hi_i, dr.gather(t.Array3f, c_hi, ju)), scale)
             rank = dr.abs(k) * 4 + (dr.minimum(i, j) & 1) * 2 + dr.select(k > 0, 1, 0)
             if (best < 0) | (area < best_area) | ((area == best_area) & (rank < best_rank)):
@@ -59,16 +55,13 @@ def nearest_neighbours(c_lo, c_hi, m, radius, scale):
 def ploc_hierarchy(lo, hi, radius: int, progress=None):
     """(left, right) of the n - 1 inner nodes of PLOC's hierarchy over the n sorted
     primitive boxes; inner nodes are numbered from n - 2 down, so the last merge is 0."""
-    t = device_types()
+    t = plain_types()
     n = len(lo.x)
     left, right = dr.zeros(t.UInt32, n - 1), dr.zeros(t.UInt32, n - 1)
     node = n - 1 + dr.arange(t.UInt32, n)
     c_lo, c_hi = t.Array3f(lo), t.Array3f(hi)
     next_id = n - 2
-    extent = dr.maximum(dr.maximum(dr.max(hi.x) - dr.min(lo.x), dr.max(hi.y) - dr.min(lo.y)),
-                        dr.max(hi.z) - dr.min(lo.z))
-    scale = dr.select(extent > 0, 1.0 / extent, 1.0)
-    dr.make_opaque(scale)
+    scale = inverse_extent(lo, hi)
     while len(node) > 1:
         m = len(node)
         nn = nearest_neighbours(c_lo, c_hi, m, radius, scale)

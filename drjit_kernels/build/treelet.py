@@ -16,19 +16,13 @@ from __future__ import annotations
 import drjit as dr
 
 from ..kernels.syntax import syntax
-from .device_prims import device_types
+from ..backend import plain_types
+from .device_prims import inverse_extent, scaled_half_area
 from .device_tree import Nodes
 from .sah import SahCost
 
 TREELET_SIZE = 7
 """Leaves per treelet (the paper's 7: 2^7 subsets per dynamic programme)."""
-
-
-def _half_area(t, lo, hi, scale):
-    """Half surface area of boxes whose extents are multiplied by ``scale`` (1 / the scene's
-    extent: float32 costs neither overflow nor underflow at any scene scale)."""
-    e = t.Array3f(dr.maximum(hi - lo, 0.0)) * scale
-    return e.x * e.y + e.z * (e.x + e.y)
 
 
 @syntax
@@ -54,7 +48,7 @@ def restructure(roots, n_inner_nodes, left, right, nlo, nhi, ncnt, ncost, scale,
     node slot k < size - 1 (flat index root * (size - 1) + k): the node, its new children,
     box, count and SAH cost, and whether the slot is used. Nodes below ``n_inner_nodes``
     are inner, the others primitives."""
-    t = device_types()
+    t = plain_types()
     w = dr.width(roots)
     slots = size - 1
     leaf = dr.alloc_local(t.UInt32, size)
@@ -95,7 +89,7 @@ def restructure(roots, n_inner_nodes, left, right, nlo, nhi, ncnt, ncost, scale,
                 leaf[at] = node
                 l_lo[0][at], l_lo[1][at], l_lo[2][at] = b_lo.x, b_lo.y, b_lo.z
                 l_hi[0][at], l_hi[1][at], l_hi[2][at] = b_hi.x, b_hi.y, b_hi.z
-                l_area[at] = dr.select(node < n_inner_nodes, _half_area(t, b_lo, b_hi, scale), -1.0)
+                l_area[at] = dr.select(node < n_inner_nodes, scaled_half_area(b_lo, b_hi, scale), -1.0)
                 l_cnt[at] = dr.gather(t.UInt32, ncnt, node)
                 l_cost[at] = dr.gather(t.Float, ncost, node)
                 k += 1
@@ -106,7 +100,7 @@ def restructure(roots, n_inner_nodes, left, right, nlo, nhi, ncnt, ncost, scale,
     s = dr.full(t.UInt32, 1, w)
     while s <= full:
         s_lo, s_hi, s_cnt = _subset_box(t, s, m, l_lo, l_hi, l_cnt)
-        area = _half_area(t, s_lo, s_hi, scale)
+        area = scaled_half_area(s_lo, s_hi, scale)
         best_cost = dr.full(t.Float, float("inf"), w)
         best_part = dr.zeros(t.UInt32, w)
         if dr.popcnt(s) == 1:
@@ -181,15 +175,12 @@ def optimize(left, right, lo, hi, *, iterations: int = 3, size: int = TREELET_SI
              node_cost: float, triangle_cost: float, progress=None):
     """(left, right) of the hierarchy over the n sorted primitive boxes ``lo``, ``hi`` after
     ``iterations`` sweeps of treelet restructuring (see module)."""
-    t = device_types()
+    t = plain_types()
     n = len(lo.x)
     left, right = t.UInt32(left), t.UInt32(right)
-    extent = dr.maximum(dr.maximum(dr.max(hi.x) - dr.min(lo.x), dr.max(hi.y) - dr.min(lo.y)),
-                        dr.max(hi.z) - dr.min(lo.z))
-    scale = dr.select(extent > 0, 1.0 / extent, 1.0)
-    dr.make_opaque(scale)
+    scale = inverse_extent(lo, hi)
     n_inner_nodes = dr.opaque(t.UInt32, n - 1)
-    area = lambda t, lo, hi: _half_area(t, lo, hi, scale)
+    area = lambda t, lo, hi: scaled_half_area(lo, hi, scale)
     for it in range(iterations):
         nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, area, t.Float)
         for p in nodes.bottom_up():

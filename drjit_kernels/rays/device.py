@@ -7,19 +7,11 @@ Nothing goes back to the host between the primary hits and the traced batches.
 
 from __future__ import annotations
 
-import types
-
 import drjit as dr
 import numpy as np
 
-from ..backend import aligned, backend
+from ..backend import aligned, backend, plain_types
 from .secondary import BATCH_SIZE, ORIGIN_OFFSET, radical_inverse
-
-
-def _types():
-    mod = dr.cuda if backend().name == "cuda" else dr.llvm
-    return types.SimpleNamespace(Float=mod.Float, Float64=mod.Float64, UInt32=mod.UInt32, UInt64=mod.UInt64,
-                                 Array3f=mod.Array3f, Array3f64=mod.Array3f64, Bool=mod.Bool)
 
 
 def _vec64(t, a):
@@ -46,7 +38,7 @@ def _pixel_hash(t, p):
 def secondary_rays_device(points, normals, view_dirs, pixels, n_per_hit: int, scene_lo, scene_hi):
     """(origins, directions, primary index) as secondary.secondary_rays, on the device:
     Array3f, Array3f and UInt32 of K * n_per_hit rays (the inputs are (K, 3) and (K,) numpy)."""
-    t = _types()
+    t = plain_types()
     k_hits = int(np.shape(points)[0])
     if k_hits == 0 or n_per_hit == 0:
         return t.Array3f(), t.Array3f(), t.UInt32()
@@ -93,7 +85,7 @@ def _spread10(x):
 
 def morton6d_keys_device(o, d, lo, hi):
     """morton.morton6d_keys on the device (UInt64 keys of Array3f origins and directions)."""
-    t = _types()
+    t = plain_types()
     lo32 = np.asarray(lo, np.float32)
     hi32 = np.asarray(hi, np.float32)
     span = np.where(hi32 > lo32, hi32 - lo32, np.float32(1.0)).astype(np.float32)
@@ -113,7 +105,7 @@ def morton6d_keys_device(o, d, lo, hi):
 def sorted_batches_device(o, d, scene_lo, scene_hi, batch_size: int = BATCH_SIZE, sort: bool = True):
     """secondary.sorted_batches on the device: UInt32 index arrays of consecutive batches of
     at most ``batch_size`` rays, each sorted by its rays' 6D Morton key when ``sort``."""
-    t = _types()
+    t = plain_types()
     n = dr.width(o.x)
     out = []
     for start in range(0, n, batch_size):
