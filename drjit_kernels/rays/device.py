@@ -2,7 +2,7 @@
 rays of secondary.py, operation for operation in the same precision (float64 for the
 directions, float32 for the keys), sorted per batch by ``dr.argsort`` (stable, like the
 host's ``np.argsort(kind="stable")``), so that the rays and their order are the host's.
-Nothing goes back to the host between the primary hits and the traced batches.
+The inputs (hit points, normals, view directions, pixel ids) still come from the host.
 """
 
 from __future__ import annotations
