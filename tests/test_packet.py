@@ -26,19 +26,18 @@ def scene(kind):
 @pytest.mark.parametrize("K", [4, 8, 16])
 @pytest.mark.parametrize("kind", ["soup", "degenerate", "far"])
 @pytest.mark.parametrize("test", ["woop", "moller_trumbore", "watertight"])
-@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8", "cwbvh8:packet_cull=interval"])
+@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
 def test_packets_hit_what_brute_force_hits(K, kind, test, layout):
     v, f = scene(kind)
     o, d = rays(K + 100, 2003, v)                     # 2003 rays: the last packet is partial
     d[::97] = 0.0                                     # invalid rays inside packets
     o[5::101] = np.nan
     d[200:264] *= np.array([-1.0, 1.0, -1.0], np.float32)   # packets whose rays' octants differ
-    layout, _, cull = layout.partition(":")
     bvh = dk.build(v, f, cache=False)
     acc = dk.pack(bvh, layout)
     r = dk.Rays.from_numpy(o, d)
     base = f"baseline:layout={layout}:triangle_test={test}"
-    cfg = f"{base}:packet={K}" + (f":{cull}" if cull else "")
+    cfg = f"{base}:packet={K}"
     h = dk.trace(acc, r, cfg).numpy()
     bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])
     assert len(bad) == 0, f"{len(bad)} rays differ from brute force, e.g. {bad[:5]}"

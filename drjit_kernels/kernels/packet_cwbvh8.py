@@ -25,7 +25,6 @@ from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
 from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, pop, ray_octant_inverse, \
     visit_wide_node
-from .packet_interval import interval_child_hits, packet_bounds, packet_far
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .syntax import syntax
 
@@ -36,31 +35,6 @@ def packet_octant_inverse(ray, active):
     for r, a in zip(reversed(ray[:-1]), reversed(active[:-1])):
         octinv = dr.select(a, ray_octant_inverse(r.idir), octinv)
     return octinv
-
-
-def packet_child_hits(words, ray, active, hitT, octinv, bounds, cfg, stats: bool):
-    """(hitmask, leafMask, rays_in): the union of the packet's child hits at the node of
-    ``words``, by each active ray's test or (``bounds``) by the interval test; with
-    ``stats``, the hit leaf children as a mask and the active rays whose own test hits a
-    child, else (hitmask, None, None)."""
-    UInt32 = backend().UInt32
-    lanes = dr.width(octinv)
-    hitmask = dr.zeros(UInt32, lanes)
-    leafMask = dr.zeros(UInt32, lanes) if stats else None
-    rays_in = dr.zeros(UInt32, lanes) if stats else None
-    if bounds is not None:
-        hitmask, leafMask = interval_child_hits(words, bounds, octinv, packet_far(hitT, active), stats)
-    if bounds is None or stats:
-        for j in range(len(ray)):
-            node = decode_for_ray(words, ray[j].idir, ray[j].ood)
-            m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
-            if bounds is None:
-                hitmask |= m
-                if stats:
-                    leafMask |= lh
-            if stats:
-                rays_in += dr.select(m != 0, 1, 0)
-    return hitmask, leafMask, rays_in
 
 
 @syntax
@@ -75,7 +49,6 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     anyActive = any_of(active)
 
     octinv = packet_octant_inverse(ray, active)
-    bounds = packet_bounds(ray, active, octinv) if cfg.packet_cull == "interval" else None
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
     nodeBase = dr.zeros(UInt32, lanes)
@@ -90,7 +63,16 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if nodeBits > NO_INNER:
             nodeIdx, nodeBits, stackPtr = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr)
             words = fetch_wide_words(nodes, nodeIdx)
-            hitmask, leafMask, rays_in = packet_child_hits(words, ray, active, hitT, octinv, bounds, cfg, stats)
+            hitmask = dr.zeros(UInt32, lanes)
+            leafMask = dr.zeros(UInt32, lanes)
+            rays_in = dr.zeros(UInt32, lanes)
+            for j in range(K):
+                node = decode_for_ray(words, ray[j].idir, ray[j].ood)
+                m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
+                hitmask |= m
+                if stats:
+                    leafMask |= lh
+                    rays_in += dr.select(m != 0, 1, 0)
             nodeBase = words.childBase
             nodeBits = (hitmask & 0xFF000000) | words.imask
             triBase = words.triBase
