@@ -1,7 +1,13 @@
 """Variants of the cwbvh8 kernel and of its tree, side by side on one device and the same
 rays, with bvh2's best configuration and Mitsuba as references: what each design choice
-buys. Also saves the PTX of each variant's AO kernel and, where ptxas is installed, its
-register count, spills and SASS instruction mix.
+buys. Mitsuba and every variant are timed in turn, ``--rounds`` rounds, so that drift on
+a shared machine reaches all alike. Also saves the generated code of each variant's AO
+kernel (PTX or LLVM IR) and, on CUDA where ptxas is installed, its register count, spills
+and SASS instruction mix.
+
+``cwbvh8 float`` is the uncompressed 8-wide node (Embree's BVH8 has one): the same tree,
+slots and header, its child boxes as float32 planes (192 bytes a node more, read as twelve
+float4 packet loads) instead of the quantised bytes, so the box test needs no decode.
 
 results/cuda/cwbvh8_variants.json was made when the repository's node step was the
 magic-number decode: its "cwbvh8 convert" rows are today's ``cwbvh8`` (the conversion
@@ -22,6 +28,7 @@ import sys
 from pathlib import Path
 
 import drjit as dr
+import numpy as np
 
 from travlab import plugin
 from travlab.drjit_kernels.backend import backend
@@ -29,7 +36,8 @@ from travlab.drjit_kernels.layout.cwbvh8 import WIDTH
 from travlab.drjit_kernels.precision import CONSERVATIVE_BOX_TESTS
 from travlab.drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
 from travlab.drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
-from travlab.plugin.bench import BenchOptions, bench_scene, prepare_scene
+from travlab.drjit_kernels.layout.fetch import fetch4
+from travlab.plugin.bench import BenchOptions, prepare_scene
 from travlab.plugin.progress import BenchProgress
 from travlab.plugin.report import print_table, result_document
 
@@ -111,12 +119,84 @@ def visit_magic(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
     return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits
 
 
+def float_planes(accel, vertices, faces) -> np.ndarray:
+    """(W * 48,) float32: each cwbvh8 node's eight child boxes uncompressed, as the wide
+    tree has them (before quantisation), in the node order and slots the layout packed:
+    per node lo.x[8], lo.y[8], lo.z[8], hi.x[8], hi.y[8], hi.z[8]. Every box lies inside
+    its quantised one (checked)."""
+    from travlab.drjit_kernels.layout.cwbvh8 import assign_slots, dequantise, pack_arrays
+    wide = accel.wide
+    perm = assign_slots(wide)
+    order = pack_arrays(wide, vertices, faces)[4]
+    take = lambda a: np.take_along_axis(a, perm[:, :, None], axis=1)[order]
+    lo, hi = take(wide.child_lo), take(wide.child_hi)
+    filled = np.take_along_axis(wide.child_kind, perm, axis=1)[order] > 0
+    words = np.array(accel.nodes).view(np.uint32).reshape(-1, 20)
+    if len(words) != len(lo):
+        raise ValueError(f"float_planes: the packed layout has {len(words)} nodes, its wide tree {len(lo)} "
+                         "(a two-level BVH, with instances, is not supported)")
+    p = words[:, 0:3].view(np.float32)
+    e = np.stack([(words[:, 3] >> (8 * a)) & 0xFF for a in range(3)], axis=1).astype(np.uint8)
+    q = words[:, 8:20].copy().view(np.uint8).reshape(-1, 2, 3, 8).transpose(0, 1, 3, 2)
+    qlo, qhi = dequantise(p, e, q[:, 0], q[:, 1])
+    if not ((qlo <= lo) & (hi <= qhi))[filled].all():
+        raise AssertionError("float_planes: the slots do not match the packed nodes")
+    lo, hi = np.where(filled[:, :, None], lo, 0.0), np.where(filled[:, :, None], hi, 0.0)
+    return np.concatenate([lo.transpose(0, 2, 1), hi.transpose(0, 2, 1)], axis=1).astype(np.float32).reshape(-1)
+
+
+def float_visit(planes):
+    """A node step reading the child boxes from ``planes`` (float_planes: twelve float4
+    packet loads per node) and only the header (two float4) from the cwbvh8 node: the
+    uncompressed 8-wide node of Embree's BVH8 against the 80-byte quantised one."""
+    def visit(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
+        t = backend()
+        u = lambda x: dr.reinterpret_array(t.UInt32, x)
+        n0, n1 = fetch4(nodes, nodeIdx * 5), fetch4(nodes, nodeIdx * 5 + 1)
+        imask, childBase, triBase, meta = u(n0.w) >> 24, u(n1.x), u(n1.y), (u(n1.z), u(n1.w))
+        q = [dr.gather(t.Array4f, planes, nodeIdx * 12 + k) for k in range(12)]
+        idir = ray.idir
+        o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
+        if o is None:
+            slab = lambda b, a: dr.fma(b, idir[a], -ray.ood[a])
+        else:
+            slab = lambda b, a: (b - o[a]) * idir[a]
+        near, far = [], []
+        for a in range(3):
+            neg = idir[a] < 0.0
+            lo, hi = (q[2 * a], q[2 * a + 1]), (q[6 + 2 * a], q[6 + 2 * a + 1])
+            near.append([dr.select(neg, hi[h], lo[h]) for h in range(2)])
+            far.append([dr.select(neg, lo[h], hi[h]) for h in range(2)])
+        i = (lambda x: dr.reinterpret_array(t.Int32, x)) if cfg.int_minmax else (lambda x: x)
+        lower, upper = i(ray.tmin), i(hitT)
+        hitmask = dr.zeros(t.UInt32, dr.width(nodeIdx))
+        leafHits = dr.zeros(t.UInt32, dr.width(nodeIdx)) if stats else None
+        for c in range(WIDTH):
+            h, k = c // 4, c % 4
+            tnear = [i(slab(near[a][h][k], a)) for a in range(3)]
+            tfar = [slab(far[a][h][k], a) for a in range(3)]
+            if o is not None:
+                tfar = [x * CONSERVATIVE for x in tfar]
+            tfar = [i(x) for x in tfar]
+            hit = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower)) <= \
+                vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
+            m = (meta[h] >> (8 * k)) & 0xFF
+            inner = (m & 0x18) == 0x18
+            bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+            hitmask |= dr.select(hit, (m >> 5) << bitIndex, 0)
+            if stats:
+                leafHits += dr.select(hit & ~inner & (m != 0), 1, 0)
+        return childBase, (hitmask & 0xFF000000) | imask, triBase, hitmask & 0x00FFFFFF, leafHits
+    return visit
+
+
 AUTO2 = "baseline:loop=if_if:int_minmax=true"
-#: (name, config spec, node step (None: the layout's own), binary-tree build options,
-#: collapse options)
+#: (name, config spec, node step (None: the layout's own; "float": float_visit), binary-tree
+#: build options, collapse options)
 VARIANTS = [
     ("bvh2 auto", AUTO2, None, None, None),
     ("cwbvh8", WIDE, None, None, None),
+    ("cwbvh8 float", WIDE, "float", None, None),
     ("cwbvh8 magic", WIDE, visit_magic, None, None),
     ("cwbvh8 if_if", WIDE + ":loop=if_if", None, None, None),
     ("cwbvh8 persistent", WIDE + ":persistent=true", None, None, None),
@@ -127,14 +207,12 @@ VARIANTS = [
 ]
 
 
-def kernel_ptx(setup, spec, ray_type):
-    from travlab.drjit_kernels.config import parse_config_spec
-    from travlab.drjit_kernels.trace import launch, prepare_rays
-    cfg = parse_config_spec(spec)
-    p = prepare_rays(setup.sets[ray_type][0])
+def kernel_ir(inter, rays) -> str:
+    """The generated code (PTX on CUDA, LLVM IR on LLVM) of ``inter``'s any-hit kernel."""
+    p = inter.prepare(rays)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
         dr.kernel_history()
-        launch(setup.accel_for(cfg), p, cfg, ray_type == "ao")
+        inter.launch(p, True)
         h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
     ir = h[-1]["ir"]
     return ir.getvalue() if hasattr(ir, "getvalue") else str(ir)
@@ -161,6 +239,39 @@ def ptx_report(ptx_path: Path) -> dict:
     return info
 
 
+def variant_scene(data, build_options, collapse_options):
+    """``data`` (a PreparedScene) with the tree of ``build_options`` and the 8-wide
+    collapse of ``collapse_options``, packed anew; ``data`` itself where both are None."""
+    import dataclasses
+    from travlab import drjit_kernels as dk
+    if not build_options and not collapse_options:
+        return data
+    soup = data.soup
+    bvh = dk.build(soup.vertices, soup.faces, **build_options) if build_options else data.bvh
+    out = dataclasses.replace(data, bvh=bvh, accels={})
+    if collapse_options:
+        from travlab.drjit_kernels.build.collapse_wide import collapse_to_wide
+        from travlab.drjit_kernels.layout.cwbvh8 import pack_cwbvh8
+        wide = collapse_to_wide(bvh, vertices=soup.vertices, faces=soup.faces, **collapse_options)
+        out.accels[("cwbvh8", 64)] = pack_cwbvh8(bvh, soup.vertices, soup.faces, wide=wide)
+    return out
+
+
+def variant_intersector(data, spec, node_step):
+    """travlab's intersector of ``spec`` on ``data``, its node step replaced by ``node_step``."""
+    import dataclasses
+    from travlab.drjit_kernels.backend import upload
+    from travlab.drjit_kernels.config import parse_config_spec
+    from travlab.plugin.intersectors import TravlabIntersector
+    inter = TravlabIntersector(data, parse_config_spec(spec))
+    if node_step == "float":
+        planes = upload(float_planes(inter.accel, data.soup.vertices, data.soup.faces), backend().Float)
+        node_step = float_visit(planes)
+    if node_step is not None:
+        inter.accel = dataclasses.replace(inter.accel, node_step=node_step)
+    return inter
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("scenes", nargs="+")
@@ -168,13 +279,12 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--res", default=None)
     ap.add_argument("--spp2", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=3, help="Mitsuba and every variant timed in turn, N rounds")
     ap.add_argument("--only", default=None, help="comma-separated variant names")
     args = ap.parse_args(argv)
     variant = plugin.use_variant(args.variant)
-    import dataclasses
-
-    from travlab import drjit_kernels as dk
-    from travlab.drjit_kernels.config import parse_config_spec
+    from travlab.plugin.bench import Timing, _row, work_counters
+    from travlab.plugin.intersectors import MitsubaIntersector
     from rich.console import Console
     from travlab.scenes.search import resolve
     out = Path(args.out)
@@ -184,50 +294,42 @@ def main(argv=None):
     chosen = [v for v in VARIANTS if not args.only or v[0] in args.only.split(",")]
     console = Console(width=160)
     rows, started = [], __import__("datetime").datetime.now(__import__("datetime").timezone.utc)
-    base_opts = dict(resolution=res, spp2=args.spp2, warmup=2 if cuda else 1, repeats=10 if cuda else 3)
+    opts = BenchOptions(configs=tuple(v[1] for v in chosen), resolution=res, spp2=args.spp2,
+                        warmup=2 if cuda else 1, repeats=10 if cuda else 3, rounds=args.rounds)
     with BenchProgress(console) as progress:
         for ref in map(resolve, args.scenes):
-            for k, (name, spec, node_step, build_options, collapse_options) in enumerate(chosen):
-                opts = BenchOptions(configs=(spec,), mitsuba=(k == 0), **base_opts)
-                setup = prepare_scene(ref, opts, progress)
-                saved = setup.bvh, dict(setup.accels)
-                try:
-                    if build_options:
-                        setup.bvh = dk.build(setup.soup.vertices, setup.soup.faces, **build_options)
-                        setup.accels.clear()
-                    if collapse_options:
-                        from travlab.drjit_kernels.build.collapse_wide import collapse_to_wide
-                        from travlab.drjit_kernels.layout.cwbvh8 import pack_cwbvh8
-                        soup = setup.soup
-                        wide = collapse_to_wide(setup.bvh, vertices=soup.vertices, faces=soup.faces,
-                                                **collapse_options)
-                        setup.accels[("cwbvh8", 64)] = pack_cwbvh8(setup.bvh, soup.vertices,
-                                                                   soup.faces, wide=wide)
-                    if node_step:
-                        cfg = parse_config_spec(spec)
-                        setup.accels[(cfg.layout, cfg.stack_size)] = dataclasses.replace(
-                            setup.accel_for(cfg), node_step=node_step)
-                    for r in bench_scene(ref, opts, progress):
-                        r["variant_name"] = name
-                        r["tree"] = setup.bvh.stats()
-                        r["collapse_options"] = collapse_options
-                        rows.append(r)
-                    if ref.name == args.scenes[0]:
+            setup = prepare_scene(ref, opts, progress)
+            data = setup.data
+            scenes = [variant_scene(data, b, c) for _, _, _, b, c in chosen]
+            inters = [variant_intersector(d, spec, step) for d, (_, spec, step, _, _) in zip(scenes, chosen)]
+            common = {"scene": ref.name, "triangles": data.soup.n_triangles, "builder": opts.builder,
+                      "resolution": list(setup.resolution)}
+            for ray_type in opts.ray_types:
+                batches, any_hit = setup.sets[ray_type], ray_type == "ao"
+                n_rays = sum(len(b) for b in batches)
+                timings = [Timing(MitsubaIntersector(data, coherent=ray_type == "primary"), batches, any_hit, opts)]
+                timings += [Timing(i, batches, any_hit, opts) for i in inters]
+                for _ in range(args.rounds):
+                    for (name, *_), tm in zip([("Mitsuba",)] + chosen, timings):
+                        progress.stage(f"{ref.name} {ray_type}: {name} ({n_rays:,} rays)")
+                        tm.round()
+                mi_ms, mi_hits = timings[0].result()
+                for (name, spec, step, b, c), inter, tm, d in zip(chosen, inters, timings[1:], scenes):
+                    ms, hits = tm.result()
+                    row = _row(common, ray_type, spec, inter.cfg, inter, batches, hits, mi_hits, ms, mi_ms,
+                               n_rays, work_counters(inter, batches, any_hit), any_hit, setup.ao_radius, opts)
+                    row.update(variant_name=name, tree=d.bvh.stats(), collapse_options=c,
+                               config=f"{name} = {spec}")
+                    if ray_type == "ao" and ref.name == args.scenes[0]:
                         ptx = out / "ptx" / f"{name.replace(' ', '_')}.ptx"
-                        ptx.write_text(kernel_ptx(setup, spec, "ao"))
-                        rows[-1]["ptx"] = ptx_report(ptx)
-                finally:
-                    setup.bvh = saved[0]
-                    setup.accels.clear()
-                    setup.accels.update(saved[1])
-    opts = BenchOptions(configs=tuple(v[1] for v in chosen), **base_opts)
+                        ptx.write_text(kernel_ir(inter, batches[0]))
+                        row["ptx"] = ptx_report(ptx) if cuda else None
+                    rows.append(row)
     doc = result_document(rows, variant, opts, started)
     doc["variants"] = [v[0] for v in chosen]
-    for r in rows:
-        r["config"] = f"{r['variant_name']} = {r['config']}"
     print_table(console, doc)
     for r in rows:
-        if "ptx" in r:
+        if r.get("ptx"):
             p = r["ptx"]
             console.print(f"{r['variant_name']}: registers {p.get('registers')}, spills {p.get('spill_bytes')}, "
                           f"SASS {p.get('sass_instructions')}, top {list((p.get('sass_top') or {}).items())[:12]}",

@@ -34,7 +34,8 @@ def _dk():
 
 
 def combos():
-    """Every valid TraversalConfig that differs from the default in the kernel flags."""
+    """Every valid TraversalConfig that differs from the default in the kernel flags
+    (packets included where the commit has them)."""
     dk = _dk()
     space = {
         "layout": ("bvh2", "cwbvh8"),
@@ -46,6 +47,8 @@ def combos():
         "triangle_fetch": ("gather", "texture"),
         "triangle_test": ("woop", "moller_trumbore", "watertight"),
     }
+    if "packet" in getattr(dk.TraversalConfig, "__dataclass_fields__", {}):
+        space["packet"] = (1, 4, 8, 16)         # commits from before packets have per-ray kernels only
     names = list(space)
     for values in itertools.product(*space.values()):
         flags = dict(zip(names, values))
