@@ -103,24 +103,16 @@ def fetch_wide_words(nodes, nodeIdx) -> WideWords:
     return WideWords(n0, scale, w3 >> 24, u(n1.x), u(n1.y), (u(n1.z), u(n1.w)), qlo, qhi)
 
 
-def plane_bytes(w: WideWords) -> WideWords:
-    """``w`` with its quantised planes as one Float per child slot (per axis eight), so that
-    the rays of a packet share one conversion of each byte instead of doing it each."""
-    Float = backend().Float
-    floats = lambda words: tuple(Float((words[c // 4] >> (8 * (c % 4))) & 0xFF) for c in range(WIDTH))
-    return w._replace(qlo=tuple(floats(q) for q in w.qlo), qhi=tuple(floats(q) for q in w.qhi))
-
-
 def decode_for_ray(w: WideWords, idir, ood) -> WideNode:
     """``w`` as one ray's slab test reads it; per axis, the near plane of a ray going
-    negative is the box's high side (per word of four bytes, or per slot after plane_bytes)."""
+    negative is the box's high side."""
     neg = [idir[a] < 0.0 for a in range(3)]
     return WideNode(
         w.n0, w.scale, [w.scale[a] * idir[a] for a in range(3)],
         [dr.fma(w.n0[a], idir[a], -ood[a]) for a in range(3)], w.imask, w.childBase, w.triBase,
         w.meta,
-        [tuple(dr.select(neg[a], hi, lo) for lo, hi in zip(w.qlo[a], w.qhi[a])) for a in range(3)],
-        [tuple(dr.select(neg[a], lo, hi) for lo, hi in zip(w.qlo[a], w.qhi[a])) for a in range(3)])
+        [tuple(dr.select(neg[a], w.qhi[a][h], w.qlo[a][h]) for h in range(2)) for a in range(3)],
+        [tuple(dr.select(neg[a], w.qlo[a][h], w.qhi[a][h]) for h in range(2)) for a in range(3)])
 
 
 def fetch_wide_node(nodes, nodeIdx, idir, ood) -> WideNode:
@@ -171,13 +163,9 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
     width = dr.width(octinv)
     hitmask = dr.zeros(UInt32, width)
     leafHits = dr.zeros(UInt32, width) if stats else None
-    converted = len(near[0]) == WIDTH          # plane_bytes: one Float per slot
     for c in range(WIDTH):
         h, shift = c // 4, 8 * (c % 4)
-        if converted:
-            byte = lambda planes, a: planes[a][c]
-        else:
-            byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
+        byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
         tnear = [i(slab(byte(near, a), a)) for a in range(3)]
         tfar = [slab(byte(far, a), a) for a in range(3)]
         if o is not None:

@@ -2,9 +2,8 @@
 groups of kernels/cwbvh8.py (Ylitie, Karras & Laine 2017).
 
 A lane traces ``cfg.packet`` = K consecutive rays with one stack of node groups. Each node
-is fetched once per packet, its header decoded and its 48 plane bytes converted to floats
-once; each active ray tests the eight child boxes against its own t interval (taking each
-axis' near and far planes by its own direction), and the packet's node group and triangle group
+is fetched once per packet and its header decoded once; each active ray tests the eight
+child boxes against its own t interval, and the packet's node group and triangle group
 are the union of its rays' hits. Children are ordered by the octant of the packet's
 first active ray (the order decides only which child comes first, never which are
 visited). Each triangle of the group is fetched once and tested against every active ray;
@@ -24,8 +23,8 @@ from ..layout.cwbvh8 import ROOT_GROUP
 from ..layout.fetch import fetch4
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
-from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, plane_bytes, pop, \
-    ray_octant_inverse, visit_wide_node
+from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, pop, ray_octant_inverse, \
+    visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .syntax import syntax
 
@@ -63,7 +62,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         # Next node: one fetch, K rays' child tests, the union of their hits.
         if nodeBits > NO_INNER:
             nodeIdx, nodeBits, stackPtr = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr)
-            words = plane_bytes(fetch_wide_words(nodes, nodeIdx))
+            words = fetch_wide_words(nodes, nodeIdx)
             hitmask = dr.zeros(UInt32, lanes)
             leafMask = dr.zeros(UInt32, lanes)
             rays_in = dr.zeros(UInt32, lanes)
