@@ -39,6 +39,19 @@ def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
         return json.loads(out.read_text())
 
 
+def tree_id(tree: Path) -> str:
+    """The tree as a result file names it: its commit (``+changes`` when its files differ from
+    it), or that it has no git history (an archive); never its path on this machine."""
+    def git(*cmd):
+        r = subprocess.run(["git", "-C", str(tree), *cmd], capture_output=True, text=True)
+        return r.stdout.strip() if r.returncode == 0 else None
+    top = git("rev-parse", "--show-toplevel")
+    if top is None or Path(top).resolve() != tree.resolve():
+        return "a source tree without git history (e.g. git archive of a commit)"
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return git("rev-parse", "--short", "HEAD") + (" +changes" if dirty else "")
+
+
 def summary(docs: dict, labels, trees, bench_args, rounds: int) -> dict:
     """The result document of the runs so far: every run, and per row each tree's MRays/s,
     Mitsuba's, the hits, and the second tree's median over the first's."""
@@ -62,7 +75,7 @@ def summary(docs: dict, labels, trees, bench_args, rounds: int) -> dict:
             row["same_hits"] = len(set(row[f"{a}_hits"] + row[f"{b}_hits"])) == 1
     first = docs[a][0]
     return {"what": f"same-run benchmark of two source trees, alternating, {rounds} round(s)",
-            "labels": list(labels), "trees": [str(t) for t in trees], "bench_args": bench_args,
+            "labels": list(labels), "trees": [tree_id(Path(t)) for t in trees], "bench_args": bench_args,
             "device": first["device"], "variant": first["variant"],
             "travlab_version": first["travlab_version"], "rounds": docs, "rows": list(rows.values())}
 
