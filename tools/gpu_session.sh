@@ -3,7 +3,8 @@
 # priority, each with its own time limit so that what finished comes back if a later step
 # does not: (1) the kernels' CUDA-vs-LLVM check, (2) the same-run A/B of the pre-refactor tree
 # against this one (issues 15, 13), (3) packets against per-ray traversal on both layouts
-# (issue 14), (4) the device builders (issue 16), (5) the instanced forest beside OptiX (issue 12).
+# (issue 14), (4) the device builders (issue 16), (5) the instanced forest beside OptiX (issue 12),
+# (6) the uncompressed 8-wide node (issue 14).
 #   tools/gpu_session.sh WHEELS_DIR SCENES_DIR OLD_TREE OUT_DIR
 set -uo pipefail
 wheels=${1:?wheels folder}; scenes=${2:?scenes folder}; old=${3:?old source tree}; out=${4:?output folder}
@@ -24,4 +25,7 @@ timeout 110 tl bench sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 
 timeout 90 python3 tools/gpu_device_build.py --out "$out/device_build.json" sibenik crytek_sponza hall:2M 2>&1 | tail -8
 timeout 60 tl bench forest --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
     --configs baseline,auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/forest.json" 2>&1 | tail -3
+# (6) if time is left: the uncompressed 8-wide node against the quantised one (issue 14 item 5)
+timeout 120 python3 tools/cwbvh8_variants.py sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
+    --rounds 2 --only "cwbvh8,cwbvh8 float" --out "$out/variants" 2>&1 | tail -3
 ls -la "$out"
