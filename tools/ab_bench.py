@@ -41,20 +41,24 @@ def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
 
 def tree_id(tree: Path) -> str:
     """The tree as a result file names it: its commit (``+changes`` when its files differ from
-    it), or that it has no git history (an archive); never its path on this machine."""
+    it), or that git cannot tell (an archive, or no git installed); never its path on this machine."""
     def git(*cmd):
-        r = subprocess.run(["git", "-C", str(tree), *cmd], capture_output=True, text=True)
+        try:
+            r = subprocess.run(["git", "-C", str(tree), *cmd], capture_output=True, text=True)
+        except OSError:                 # no git on this machine (the GPU machine may have none)
+            return None
         return r.stdout.strip() if r.returncode == 0 else None
     top = git("rev-parse", "--show-toplevel")
     if top is None or Path(top).resolve() != tree.resolve():
-        return "a source tree without git history (e.g. git archive of a commit)"
+        return "a source tree whose commit git cannot tell (a git archive, or no git here)"
     dirty = git("status", "--porcelain", "--untracked-files=no")
     return git("rev-parse", "--short", "HEAD") + (" +changes" if dirty else "")
 
 
-def summary(docs: dict, labels, trees, bench_args, rounds: int) -> dict:
+def summary(docs: dict, labels, tree_ids, bench_args, rounds: int) -> dict:
     """The result document of the runs so far: every run, and per row each tree's MRays/s,
-    Mitsuba's, the hits, and the second tree's median over the first's."""
+    Mitsuba's, the hits, and the second tree's median over the first's (``tree_ids``: each
+    tree's tree_id, taken before the first run)."""
     rows = {}
     for label in labels:
         for doc in docs[label]:
@@ -75,7 +79,7 @@ def summary(docs: dict, labels, trees, bench_args, rounds: int) -> dict:
             row["same_hits"] = len(set(row[f"{a}_hits"] + row[f"{b}_hits"])) == 1
     first = docs[a][0]
     return {"what": f"same-run benchmark of two source trees, alternating, {rounds} round(s)",
-            "labels": list(labels), "trees": [tree_id(Path(t)) for t in trees], "bench_args": bench_args,
+            "labels": list(labels), "trees": list(tree_ids), "bench_args": bench_args,
             "device": first["device"], "variant": first["variant"],
             "travlab_version": first["travlab_version"], "rounds": docs, "rows": list(rows.values())}
 
@@ -92,13 +96,14 @@ def main(argv=None) -> int:
     bench_args = argv[split + 1:]
     labels = args.labels.split(",")
     trees = [Path(t) for t in args.trees]
+    tree_ids = [tree_id(t) for t in trees]
     cache = Path(tempfile.mkdtemp(prefix="travlab-ab-"))
     docs = {label: [] for label in labels}
     for r in range(args.rounds):
         for label, tree in zip(labels, trees):
             print(f"round {r + 1}/{args.rounds}: {label} ({tree})", flush=True)
             docs[label].append(run_bench(tree, bench_args, cache))
-            doc = summary(docs, labels, trees, bench_args, args.rounds)
+            doc = summary(docs, labels, tree_ids, bench_args, args.rounds)
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(json.dumps(doc, indent=1))     # after each run: a kill keeps them
     rows = {(r["scene"], r["ray_type"], r["config"]): r for r in doc["rows"]}
