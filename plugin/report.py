@@ -8,6 +8,7 @@ from importlib import metadata
 import drjit as dr
 import mitsuba as mi
 
+from travlab.drjit_kernels.cpu_target import llvm_target
 from travlab.drjit_kernels.device import device_name
 
 
@@ -26,6 +27,7 @@ def result_document(rows, variant, opts, started) -> dict:
         "date": started.isoformat(timespec="seconds"),
         "mitsuba_version": mi.__version__,
         "drjit_version": dr.__version__,
+        **({"cpu_target": llvm_target()} if variant.startswith("llvm") else {}),
         "options": {k: (list(v) if isinstance(v, tuple) else v)
                     for k, v in dataclasses.asdict(opts).items()},
         "timing": "trace kernels only (Dr.Jit kernel history), median of repeats after warm-up"

@@ -71,3 +71,34 @@ def test_kernel_fingerprint_covers_packets():
     assert packets == {(layout, k) for layout in ("bvh2", "cwbvh8") for k in (4, 8, 16)}
     assert all(c.loop == "while_while" and not c.persistent and not c.postpone for c in configs if c.packet > 1)
     assert len({c for c in configs}) == len(configs)
+
+
+def test_restrict_llvm_names_the_valid_instruction_sets():
+    from travlab.drjit_kernels.cpu_target import restrict_llvm
+    with pytest.raises(ValueError, match="avx9.*native, avx2"):
+        restrict_llvm("avx9")
+
+
+@pytest.mark.slow
+def test_isa_bench_holds_both_sides_to_avx2_and_keeps_the_hits(tmp_path):
+    """tools/isa_bench.py at 8 lanes: the run reports Dr.Jit's AVX2 target and Embree's
+    max_isa=avx2, and the kernels (per ray and packets, both layouts) hit what Mitsuba hits."""
+    import shutil
+    from travlab.drjit_kernels.cpu_target import host_isa
+    if host_isa() not in ("avx512", "avx2"):
+        pytest.skip(f"this CPU has no AVX2 (its widest: {host_isa()})")
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler for tools/embree_config.c")
+    out = tmp_path / "isa.json"
+    configs = "baseline,baseline:layout=cwbvh8,baseline:packet=4,baseline:layout=cwbvh8:packet=8"
+    assert tool("isa_bench").main(["--isas", "avx2", "--rounds", "1", "--out", str(out), "--",
+                                   "hall", "--res", "48x32", "--spp2", "1", "--configs", configs]) == 0
+    import json
+    doc = json.loads(out.read_text())
+    assert doc["targets"]["avx2"]["vector_width"] == 8 and doc["targets"]["avx2"]["isa"] == "avx2"
+    assert doc["targets"]["avx2"]["embree"] == "max_isa=avx2"
+    runs = doc["rounds"]["avx2"][0]["runs"]
+    assert len(runs) == 4 * 3
+    for run in runs:
+        assert run["hit_agreement"] == 1.0, run
+        assert run["triangle_agreement"] is None or run["triangle_agreement"] >= 0.9999, run
