@@ -159,6 +159,7 @@ def scene_soup(ref):
     return scene_triangles(str(ref.xml_path))
 
 
+@pytest.mark.slow
 def test_sah_ordering_on_sibenik(shared_scene):
     s = scene_soup(shared_scene("sibenik"))
     bvhs = {b: dk.build(s.vertices, s.faces, builder=b) for b in BUILDER_NAMES}

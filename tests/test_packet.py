@@ -23,8 +23,14 @@ def scene(kind):
     return (v + np.float32(1e4)).astype(np.float32), f            # far from the origin
 
 
-@pytest.mark.parametrize("K", [4, 8, 16])
-@pytest.mark.parametrize("kind", ["soup", "degenerate", "far"])
+def _kind_K():
+    """Every scene at every K; the soup's wide packets (the slowest cases) only in the full run."""
+    for kind in ("soup", "degenerate", "far"):
+        for K in (4, 8, 16):
+            yield pytest.param(kind, K, marks=pytest.mark.slow if kind == "soup" and K > 4 else ())
+
+
+@pytest.mark.parametrize("kind,K", list(_kind_K()))
 @pytest.mark.parametrize("test", ["woop", "moller_trumbore", "watertight"])
 @pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
 def test_packets_hit_what_brute_force_hits(K, kind, test, layout):

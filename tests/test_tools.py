@@ -29,7 +29,7 @@ def tool(name):
     return module
 
 
-@pytest.mark.parametrize("offset", [0.0, 1e4])
+@pytest.mark.parametrize("offset", [0.0, pytest.param(1e4, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("test", ["auto", "watertight"])
 def test_float_planes_node_hits_what_the_quantised_node_hits(offset, test):
     variants = tool("cwbvh8_variants")
