@@ -15,6 +15,7 @@ import numpy as np
 
 from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.config import parse_config_spec
+from travlab.drjit_kernels.cpu_target import llvm_target
 from travlab.drjit_kernels.memory import check_trace_memory
 from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
 from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
@@ -113,11 +114,20 @@ class Timing:
                                          for p, r in zip(self.prepared, self.raw)]
 
 
+def simd_width() -> int:
+    """Lanes that run in lockstep: a CUDA warp, or the LLVM target's vector width (16 with
+    AVX-512, 8 with AVX2)."""
+    if dk.backend().name == "cuda":
+        return 32
+    target = llvm_target()
+    return target["vector_width"] if target else 16
+
+
 def work_counters(inter, batches, any_hit: bool) -> dict:
     """Per-ray averages of the kernel's work counters over ``batches`` (one more, untimed
     launch with the counters compiled in), and the SIMD efficiency estimate."""
     sums, busy, slots, n = {}, 0.0, 0.0, 0
-    width = 32 if dk.backend().name == "cuda" else 16
+    width = simd_width()
     for b in batches:
         p = inter.prepare(b)
         c = inter.counters(p, any_hit)
@@ -129,9 +139,10 @@ def work_counters(inter, batches, any_hit: bool) -> dict:
         n += len(b)
     counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
     if not inter.cfg.persistent and slots:
-        # Loop iterations of each ray over those of the slowest ray of its SIMD packet
-        # (LLVM: 16 lanes) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
+        # Loop iterations of each ray over those of the slowest ray of its SIMD vector
+        # (LLVM: the target's width) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
         counters["simd_efficiency_estimate"] = busy / slots
+        counters["simd_width"] = width
     return counters
 
 

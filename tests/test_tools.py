@@ -101,4 +101,5 @@ def test_isa_bench_holds_both_sides_to_avx2_and_keeps_the_hits(tmp_path):
     assert len(runs) == 4 * 3
     for run in runs:
         assert run["hit_agreement"] == 1.0, run
+        assert run["stats"].get("simd_width", 8) == 8, run["stats"]      # SIMD efficiency over 8 lanes
         assert run["triangle_agreement"] is None or run["triangle_agreement"] >= 0.9999, run
