@@ -38,7 +38,7 @@ import os
 import re
 
 BUILD_BYTES_PER_TRIANGLE = {"sah": 900, "sweep": 550, "sbvh": 1500}
-DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450)}   # (host, device)
+DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450), "dsbvh": (300, 1500)}   # (host, device)
 PACK_HOST_BYTES_PER_REFERENCE = 1000
 FIXED_BYTES = 64 << 20
 TRACE_BYTES_PER_RAY = 128

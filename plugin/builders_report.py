@@ -6,7 +6,7 @@ Every (scene, builder) is built afresh (the disk cache is bypassed, so the
 times are build times) and reported with ``BVH.stats()``: SAH cost under the
 paper's cost model (node 1, triangle 1), node, leaf and reference counts,
 average leaf size, duplication, depth, build seconds. The device builders
-(lbvh, ploc) run on the ``--variant``'s backend, after one warm-up build that
+(lbvh, ploc, dsbvh) run on the ``--variant``'s backend, after one warm-up build that
 compiles their kernels (a one-time cost per machine: Dr.Jit caches them on
 disk). The document records the CPU, the GPU where one is used, the load
 average around the run and the date, since build times depend on them.
@@ -24,7 +24,7 @@ from time import perf_counter
 import numpy as np
 
 BUILDERS = ("sah", "sweep", "sbvh", "lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "ploc+split",
-            "lbvh+split+treelet", "ploc+split+treelet")
+            "lbvh+split+treelet", "ploc+split+treelet", "dsbvh", "dsbvh+treelet")
 
 
 def cpu_model() -> str:

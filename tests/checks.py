@@ -170,7 +170,7 @@ def check_clipped_tree(bvh, vertices, faces, max_leaf_size=8, max_depth=64):
 
 def check_any(builder, bvh, vertices, faces, **kw):
     """check_tree, or check_clipped_tree for the builders that split triangles."""
-    if builder.startswith("sbvh") or "+split" in builder:
+    if builder.startswith(("sbvh", "dsbvh")) or "+split" in builder:
         check_clipped_tree(bvh, vertices, faces, **kw)
     else:
         check_tree(bvh, vertices, faces, **kw)

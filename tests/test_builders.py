@@ -14,8 +14,9 @@ from oracle import unexplained_mismatches
 from checks import check_any, check_clipped_tree, check_tree, random_mesh, random_soup, rays, soup
 
 BUILDER_NAMES = ("sah", "sweep", "sbvh", "lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "ploc+split",
-                 "lbvh+split+treelet", "sah+treelet", "sbvh+treelet")
-DEVICE_BUILDERS = ("lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "ploc+split", "lbvh+split+treelet")
+                 "lbvh+split+treelet", "sah+treelet", "sbvh+treelet", "dsbvh", "dsbvh+treelet")
+DEVICE_BUILDERS = ("lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "ploc+split", "lbvh+split+treelet", "dsbvh",
+                   "dsbvh+treelet")
 SAH_TOLERANCE = 1.02
 
 
@@ -123,7 +124,7 @@ def test_hits_match_brute_force(builder, scene):
     bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])
     assert len(bad) == 0, f"{builder}: {len(bad)} rays differ from brute force, e.g. {bad[:5]}"
     assert h["hit"].sum() > 300
-    if builder in ("sbvh", "ploc+split", "lbvh+split+treelet") and scene == "huge":
+    if builder in ("sbvh", "ploc+split", "lbvh+split+treelet", "dsbvh", "dsbvh+treelet") and scene == "huge":
         assert bvh.stats()["duplication"] > 1.0
 
 
@@ -243,7 +244,7 @@ def test_builder_names_with_suffix():
     assert split_builder("ploc+treelet") == ("ploc", {"optimize": "treelet"})
     assert split_builder("lbvh+split+treelet") == ("lbvh", {"presplit": 0.3, "optimize": "treelet"})
     assert split_builder("sbvh+treelet") == ("sbvh", {"optimize": "treelet"})
-    assert set(ALL_NAMES) == set(BUILDERS) | {f"{b}+treelet" for b in ("sah", "sweep", "sbvh")} | {
+    assert set(ALL_NAMES) == set(BUILDERS) | {f"{b}+treelet" for b in ("sah", "sweep", "sbvh", "dsbvh")} | {
         f"{b}+{s}" for b in ("lbvh", "ploc") for s in ("treelet", "split", "split+treelet")}
     for bad in ("sah+split", "ploc+", "ploc+nope", "ploc+treelet+split", "sbvh+split"):
         with pytest.raises(ValueError, match="valid builders: lbvh, lbvh\\+split, lbvh\\+split\\+treelet, lbvh\\+treelet, ploc"):

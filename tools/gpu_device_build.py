@@ -1,10 +1,10 @@
-"""On the GPU machine: the device builders (lbvh, ploc, +treelet) and the device secondary
+"""On the GPU machine: the device builders (lbvh, ploc, dsbvh, +treelet) and the device secondary
 rays on cuda_ad_rgb, checked and timed in one process, written as one JSON document.
 
     python3 tools/gpu_device_build.py --out OUT.json [--variant cuda_ad_rgb] SCENE...
 
 Checks (recorded, and the exit status is 1 if one fails): every device builder's tree is
-valid (tests/checks.check_tree) on a random soup with huge triangles, and its closest hits
+valid (tests/checks.check_any) on a random soup with huge triangles, and its closest hits
 equal float64 brute force (tests/oracle.unexplained_mismatches); the device secondary rays
 and their sorted order equal the host's, bit for bit. Then per scene and builder: build
 seconds (kernels compiled beforehand, median of ``--repeats`` uncached builds), SAH cost,
@@ -38,11 +38,11 @@ except ImportError:
 
 import numpy as np  # noqa: E402
 
-DEVICE_BUILDERS = ("lbvh", "ploc", "lbvh+treelet", "ploc+treelet")
+DEVICE_BUILDERS = ("lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "dsbvh", "dsbvh+treelet")
 
 
 def checks(echo) -> dict:
-    from checks import check_tree, random_soup, rays
+    from checks import check_any, random_soup, rays
     from oracle import unexplained_mismatches
     from travlab import drjit_kernels as dk
     from travlab.drjit_kernels.rays.device import secondary_rays_device, sorted_batches_device
@@ -58,7 +58,7 @@ def checks(echo) -> dict:
     for b in DEVICE_BUILDERS:
         bvh = dk.build(v, f, builder=b, cache=False)
         try:
-            check_tree(bvh, v, f)
+            check_any(b, bvh, v, f)
             valid = True
         except AssertionError as e:
             valid = f"invalid: {e}"
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("scenes", nargs="*")
     ap.add_argument("--out", required=True)
     ap.add_argument("--variant", default="cuda_ad_rgb")
-    ap.add_argument("--builders", default="sah,lbvh,ploc,lbvh+treelet,ploc+treelet")
+    ap.add_argument("--builders", default="sah,lbvh,ploc,lbvh+treelet,ploc+treelet,dsbvh,dsbvh+treelet")
     ap.add_argument("--host-builders-up-to", type=int, default=3_000_000,
                     help="run the numpy builders only on scenes up to this many triangles")
     ap.add_argument("--repeats", type=int, default=3)

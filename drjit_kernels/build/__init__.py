@@ -19,6 +19,7 @@ from .sbvh import build_sbvh
 from .sweep import build_sweep
 from .lbvh import build_lbvh
 from .ploc import build_ploc
+from .dsbvh import build_dsbvh
 from .presplit import KARRAS_AILA_FRACTION
 from .analytic import AnalyticPrims
 from .instances import Instances
@@ -26,13 +27,14 @@ from .bvh import BVH
 from .frame import extra_boxes, frame_origin, to_frame
 from ..memory import check_build_memory
 
-BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh, "lbvh": build_lbvh, "ploc": build_ploc}
+BUILDERS = {"sah": build_sah, "sweep": build_sweep, "sbvh": build_sbvh, "lbvh": build_lbvh, "ploc": build_ploc,
+            "dsbvh": build_dsbvh}
 """Builder name -> function(vertices, faces, *, progress=None, **options) -> BVH."""
 
 #: builder-name suffixes of the device builders, and the options they set.
 SUFFIXES = {"split": ("presplit", KARRAS_AILA_FRACTION), "treelet": ("optimize", "treelet")}
 
-BUILDER_NAMES = tuple(BUILDERS) + tuple(f"{b}+treelet" for b in ("sah", "sweep", "sbvh")) + \
+BUILDER_NAMES = tuple(BUILDERS) + tuple(f"{b}+treelet" for b in ("sah", "sweep", "sbvh", "dsbvh")) + \
     tuple(f"{b}{s}" for b in ("lbvh", "ploc") for s in ("+treelet", "+split", "+split+treelet"))
 """What ``builder=`` and ``--builder`` take: a builder; with the suffix ``+treelet`` its tree
 restructured by treelets (``optimize="treelet"``: treelet.py, on the device; retree.py for

@@ -20,7 +20,7 @@ import numpy as np
 
 from .bvh import BVH
 from ..backend import plain_types
-from .device_prims import sorted_primitives
+from .device_prims import primitive_boxes, sorted_primitives
 from .sah import SahCost
 from .top_down import empty_bvh
 
@@ -235,10 +235,12 @@ def _phase(progress, n: int, start: float, share: float):
     return lambda done, total: progress(min(n, int(n * (start + share * done / max(total, 1)))), n)
 
 
-def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxes) -> BVH:
+def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxes, references: bool = False) -> BVH:
     """A device builder: sort the primitives, ``hierarchy(codes, lo, hi, progress)`` ->
     (left, right), then the boxes, the SAH leaves and the numbering (device_tree.finish);
-    ``progress(done, n)`` runs through the phases."""
+    ``progress(done, n)`` runs through the phases. With ``references`` the hierarchy makes
+    its own references of the unsorted primitives: ``hierarchy(ids, lo, hi, progress)`` ->
+    (left, right, ids, lo, hi)."""
     t0 = perf_counter()
     if options["max_leaf_size"] < 1 or options["max_depth"] < 0:
         raise ValueError(f"build_{name} needs max_leaf_size >= 1 and max_depth >= 0, got {options}")
@@ -248,7 +250,11 @@ def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxe
     n_extra = 0 if extra_boxes is None else int(extra_boxes.shape[1])
     if not options.get("presplit", 0.0) >= 0:
         raise ValueError(f"build_{name} needs presplit >= 0 (a fraction of extra references), got {options['presplit']}")
-    ids, lo, hi, codes, kept = sorted_primitives(vertices, faces, extra_boxes, options.get("presplit", 0.0))
+    if references:
+        ids, lo, hi = primitive_boxes(vertices, faces, extra_boxes)
+        kept = len(ids)
+    else:
+        ids, lo, hi, codes, kept = sorted_primitives(vertices, faces, extra_boxes, options.get("presplit", 0.0))
     n = len(ids)
     cost = dict(max_leaf_size=options["max_leaf_size"], node_cost=options["node_cost"],
                 triangle_cost=options["triangle_cost"])
@@ -259,7 +265,10 @@ def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxe
     else:
         treelet = options.get("optimize", "none") == "treelet"
         phases = (0.5, 0.3, 0.2) if treelet else (0.6, 0.0, 0.4)      # rough shares of the build time
-        left, right = hierarchy(codes, lo, hi, _phase(progress, n, 0.0, phases[0]))
+        if references:
+            left, right, ids, lo, hi = hierarchy(ids, lo, hi, _phase(progress, n, 0.0, phases[0]))
+        else:
+            left, right = hierarchy(codes, lo, hi, _phase(progress, n, 0.0, phases[0]))
         dr.eval(left, right)
         if treelet:
             from .treelet import optimize
@@ -267,7 +276,7 @@ def device_build(name, vertices, faces, options, hierarchy, progress, extra_boxe
             dr.eval(left, right)
         bvh = finish(left, right, ids, lo, hi, n_triangles=n_triangles,
                      progress=_phase(progress, n, phases[0] + phases[1], phases[2]), **cost)
-        if n > kept:
+        if len(ids) > kept:
             bvh = drop_repeats(bvh)
     if progress is not None and n <= 1:
         progress(n, n)
