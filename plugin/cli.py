@@ -41,8 +41,9 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--batch", type=positive_int, default=1 << 20,
                    help="secondary rays per sorted batch (default: 1048576 = 2^20, the paper's)")
     b.add_argument("--builder", default="sah",
-                   help="BVH builder(s), comma-separated: sah, sweep, sbvh (numpy, host), lbvh, ploc "
-                        "(Dr.Jit, on the variant's device; +split: Karras & Aila's triangle splitting first); "
+                   help="BVH builder(s), comma-separated: sah, sweep, sbvh (numpy, host), lbvh, ploc, "
+                        "dsbvh (Dr.Jit, on the variant's device; dsbvh: spatial splits; +split: Karras & "
+                        "Aila's triangle splitting first, lbvh and ploc); "
                         "any with +treelet: restructured by treelets on the device (e.g. sbvh+treelet, "
                         "ploc+split+treelet); each scene is "
                         "run once per builder")

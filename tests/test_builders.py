@@ -128,10 +128,11 @@ def test_hits_match_brute_force(builder, scene):
         assert bvh.stats()["duplication"] > 1.0
 
 
-def test_huge_triangles_are_split_and_duplicated():
+@pytest.mark.parametrize("builder", ("sbvh", "dsbvh"))
+def test_huge_triangles_are_split_and_duplicated(builder):
     v, f = random_soup(2000, seed=9, size=0.02)
     v, f = with_huge_triangles(2 * v - 1, f, k=4, span=1.0)   # four triangles across 2000 small ones
-    bvh = dk.build(v, f, builder="sbvh", cache=False)
+    bvh = dk.build(v, f, builder=builder, cache=False)
     check_clipped_tree(bvh, v, f)
     big = np.arange(len(f) - 4, len(f))
     refs = np.bincount(bvh.prim_index.astype(np.int64), minlength=len(f))
@@ -177,6 +178,9 @@ def test_sah_ordering_on_sibenik(shared_scene):
     assert cost["lbvh+treelet"] < 0.7 * cost["lbvh"], cost
     # Restructuring the top-down trees (retree.py) lowers their cost too.
     assert cost["sah+treelet"] < 0.97 * cost["sah"] and cost["sbvh+treelet"] < cost["sbvh"], cost
+    # The device SBVH: within 3% of the host's (binned against full-sweep object splits;
+    # measured 2.0% above), and restructured below it (measured 5.4% below).
+    assert cost["dsbvh"] <= 1.03 * cost["sbvh"] and cost["dsbvh+treelet"] < 0.97 * cost["sbvh"], cost
     stats = bvhs["sbvh"].stats()
     assert 1.0 < stats["duplication"] < 2.0 and stats["depth"] <= 64 and stats["max_leaf_size"] <= 8
 
@@ -289,11 +293,11 @@ def test_options_are_complete_and_cached(tmp_path, monkeypatch):
 
 def test_progress_reaches_the_total():
     v, f = with_huge_triangles(*random_soup(500, seed=14))
-    for builder in ("sweep", "sbvh", "ploc", "ploc+split+treelet", "lbvh+treelet"):
+    for builder in ("sweep", "sbvh", "ploc", "ploc+split+treelet", "lbvh+treelet", "dsbvh+treelet"):
         calls = []
         bvh = dk.build(v, f, builder=builder, cache=False, progress=lambda d, t: calls.append((d, t)))
         assert calls and calls[-1][0] == calls[-1][1], (builder, calls[-3:])
-        assert calls[-1][1] == len(bvh.prim_index) or "+split" in builder     # the references before leaves drop repeats
+        assert calls[-1][1] == len(bvh.prim_index) or "+split" in builder or "dsbvh" in builder  # before repeats drop
         assert all(d <= t for d, t in calls) and [d for d, _ in calls] == sorted(d for d, _ in calls), builder
         if builder.startswith("ploc"):
             assert len({d for d, _ in calls}) > 10, calls          # PLOC's iterations report too

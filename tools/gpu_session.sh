@@ -22,10 +22,10 @@ timeout 200 python3 tools/ab_bench.py --trees "$old" . --rounds 1 --out "$out/re
 timeout 110 tl bench sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
     --configs baseline,auto,baseline:packet=4,baseline:packet=8,baseline:layout=cwbvh8:packet=4 \
     --json "$out/packets.json" 2>&1 | tail -3
-timeout 90 python3 tools/gpu_device_build.py --out "$out/device_build.json" sibenik crytek_sponza hall:2M 2>&1 | tail -8
+timeout 100 python3 tools/gpu_device_build.py --out "$out/device_build.json" sibenik crytek_sponza hall:2M 2>&1 | tail -8
 timeout 60 tl bench forest --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
     --configs baseline,auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/forest.json" 2>&1 | tail -3
 # (6) if time is left: the uncompressed 8-wide node against the quantised one (issue 14 item 5)
-timeout 120 python3 tools/cwbvh8_variants.py sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
+timeout 60 python3 tools/cwbvh8_variants.py sibenik crytek_sponza --variant cuda_ad_rgb --res 1024x768 --spp2 8 \
     --rounds 2 --only "cwbvh8,cwbvh8 float" --out "$out/variants" 2>&1 | tail -3
 ls -la "$out"

@@ -203,7 +203,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
     parent, is_right = dr.full(t.UInt32, 0xFFFFFFFF, 1), dr.zeros(t.Bool, 1)
     out_ids, out_lo, out_hi = [], [], []
     links = []                                  # (parent inner id, is right, child value) per level
-    next_inner, next_ref, depth = 0, 0, 0
+    next_inner, next_ref, depth, shown = 0, 0, 0, 0.0
     while level.m:
         if depth == MAX_LEVELS:
             raise RuntimeError("the device SBVH did not converge (a level's children as large as their parents)")
@@ -235,8 +235,9 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             out_lo.append(dr.gather(t.Array3f, level.lo, done))
             out_hi.append(dr.gather(t.Array3f, level.hi, done))
         next_inner, next_ref = next_inner + n_split, next_ref + n_leaf
-        if progress is not None:
-            progress(next_ref, next_ref + r - len(done))
+        if progress is not None:            # references in leaves, of those made so far (never backwards)
+            shown = max(shown, next_ref / max(next_ref + r - len(done), 1))
+            progress(round(shown * n0), n0)
         if n_split == 0:
             break
 
