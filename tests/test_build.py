@@ -409,7 +409,7 @@ def test_invalid_input(vertices, faces, match):
 
 def test_unknown_builder():
     v, f = random_soup(4)
-    valid = (r"lbvh, lbvh\+split, lbvh\+split\+treelet, lbvh\+treelet, ploc, ploc\+split, "
+    valid = (r"dsbvh, dsbvh\+treelet, lbvh, lbvh\+split, lbvh\+split\+treelet, lbvh\+treelet, ploc, ploc\+split, "
              r"ploc\+split\+treelet, ploc\+treelet, sah, sah\+treelet, sbvh, sbvh\+treelet, sweep, "
              r"sweep\+treelet")
     with pytest.raises(ValueError, match=rf"'nope'.*valid builders: {valid}"):

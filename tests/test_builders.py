@@ -251,7 +251,7 @@ def test_builder_names_with_suffix():
     assert set(ALL_NAMES) == set(BUILDERS) | {f"{b}+treelet" for b in ("sah", "sweep", "sbvh", "dsbvh")} | {
         f"{b}+{s}" for b in ("lbvh", "ploc") for s in ("treelet", "split", "split+treelet")}
     for bad in ("sah+split", "ploc+", "ploc+nope", "ploc+treelet+split", "sbvh+split"):
-        with pytest.raises(ValueError, match="valid builders: lbvh, lbvh\\+split, lbvh\\+split\\+treelet, lbvh\\+treelet, ploc"):
+        with pytest.raises(ValueError, match="valid builders: dsbvh, dsbvh\\+treelet, lbvh, lbvh\\+split, lbvh\\+split\\+treelet, lbvh\\+treelet, ploc"):
             split_builder(bad)
 
 
