@@ -328,31 +328,35 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         first_ref = dr.full(t.UInt32, 0xFFFFFFFF, m)
         dr.scatter_reduce(dr.ReduceOp.Min, first_ref, rank, node)
         rank -= dr.gather(t.UInt32, first_ref, node)
-        p_all = corners(level.ids)
-        tri_all = level.ids < m_tri
         for attempt in range(2):
             r_kind = dr.gather(t.UInt32, kind, node, ~ref_leaf)
             r_axis = dr.gather(t.UInt32, axis, node)
             r_plane = dr.gather(t.UInt32, plane, node)
             s = 3 * node + r_axis
             c_b = _bin(t, _component(centre, r_axis), dr.gather(t.Float, c_lo_a, s), dr.gather(t.Float, c_scale, s), r_nb)
-            go_left = dr.select(r_kind == 0, c_b <= r_plane, rank < dr.gather(t.UInt32, cnt, node) // 2)
-            go_right = ~go_left
-            pos = dr.fma(t.Float(r_plane + 1), dr.gather(t.Float, n_step, s), dr.gather(t.Float, n_lo_a, s))
-            a_lo, a_hi = _component(level.lo, r_axis), _component(level.hi, r_axis)
-            l_lo, l_hi, rr_lo, rr_hi = _cut(t, p_all, tri_all, r_axis, pos, level.lo, level.hi)
-            l_ok, r_ok = _valid(l_lo, l_hi), _valid(rr_lo, rr_hi)
-            whole_left, whole_right = a_hi <= pos, a_lo >= pos
-            sp = r_kind == 1
-            sp_left = whole_left | (~whole_right & (l_ok | ~r_ok))
-            sp_right = ~whole_left & (whole_right | r_ok)
-            go_left = dr.select(sp, sp_left, go_left) & ~ref_leaf
-            go_right = dr.select(sp, sp_right, go_right) & ~ref_leaf
-            both = go_left & go_right
-            lb_lo = dr.select(both, l_lo, level.lo)
-            lb_hi = dr.select(both, l_hi, level.hi)
-            rb_lo = dr.select(both, rr_lo, level.lo)
-            rb_hi = dr.select(both, rr_hi, level.hi)
+            go_left = dr.select(r_kind == 0, c_b <= r_plane, rank < dr.gather(t.UInt32, cnt, node) // 2) & ~ref_leaf
+            go_right = ~go_left & ~ref_leaf
+            lb_lo, lb_hi, rb_lo, rb_hi = (t.Array3f(x) for x in (level.lo, level.hi, level.lo, level.hi))
+            dr.eval(go_left, go_right)
+            cut = dr.compress((r_kind == 1) & ~ref_leaf)
+            if len(cut):
+                # Spatial splits: each reference by its box, a straddler cut along its triangle.
+                c_ids, c_lo, c_hi, c_axis, c_plane, c_s = (dr.gather(type(x), x, cut) for x in
+                                                           (level.ids, level.lo, level.hi, r_axis, r_plane, s))
+                pos = dr.fma(t.Float(c_plane + 1), dr.gather(t.Float, n_step, c_s), dr.gather(t.Float, n_lo_a, c_s))
+                a_lo, a_hi = _component(c_lo, c_axis), _component(c_hi, c_axis)
+                l_lo, l_hi, rr_lo, rr_hi = _cut(t, corners(c_ids), c_ids < m_tri, c_axis, pos, c_lo, c_hi)
+                l_ok, r_ok = _valid(l_lo, l_hi), _valid(rr_lo, rr_hi)
+                whole_left, whole_right = a_hi <= pos, a_lo >= pos
+                sp_left = whole_left | (~whole_right & (l_ok | ~r_ok))
+                sp_right = ~whole_left & (whole_right | r_ok)
+                both = sp_left & sp_right
+                dr.scatter(go_left, sp_left, cut)
+                dr.scatter(go_right, sp_right, cut)
+                dr.scatter(lb_lo, dr.select(both, l_lo, c_lo), cut)
+                dr.scatter(lb_hi, dr.select(both, l_hi, c_hi), cut)
+                dr.scatter(rb_lo, dr.select(both, rr_lo, c_lo), cut)
+                dr.scatter(rb_hi, dr.select(both, rr_hi, c_hi), cut)
             n_l, n_r = dr.zeros(t.UInt32, m), dr.zeros(t.UInt32, m)
             dr.scatter_reduce(dr.ReduceOp.Add, n_l, 1, node, go_left)
             dr.scatter_reduce(dr.ReduceOp.Add, n_r, 1, node, go_right)
