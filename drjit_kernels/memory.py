@@ -12,10 +12,12 @@ crytek_sponza and bunny:
     sbvh     409 - 1,083 (1.38 references/tri)    1,500
     pack     770 - 860 per triangle reference     1,000
 
-plus FIXED_BYTES for the interpreter's working set. The device builders (lbvh, ploc) hold
+plus FIXED_BYTES for the interpreter's working set. The device builders (lbvh, ploc, dsbvh) hold
 their arrays on the active backend's device and the finished tree on the host: peak
 resident growth on LLVM, where both are host memory, was 356 (lbvh) and 456 (ploc) bytes
-per triangle on a random soup of 1M triangles (single-triangle leaves: the most nodes);
+per triangle on a random soup of 1M triangles (single-triangle leaves: the most nodes), and
+2,020 (dsbvh, 1.07 references per triangle) to 2,417 (dsbvh+treelet, 1.87: near its default
+budget of 2) on denser soups of 1M;
 DEVICE_BUILD_BYTES_PER_TRIANGLE splits a rounded-up figure into the host's and the
 device's share. Device bytes of a pack are the
 exact sizes of the bvh2 buffers. A trace of N rays holds the ray buffers (32 B a ray),
@@ -38,7 +40,7 @@ import os
 import re
 
 BUILD_BYTES_PER_TRIANGLE = {"sah": 900, "sweep": 550, "sbvh": 1500}
-DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450), "dsbvh": (300, 1500)}   # (host, device)
+DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450), "dsbvh": (300, 2200)}   # (host, device)
 PACK_HOST_BYTES_PER_REFERENCE = 1000
 FIXED_BYTES = 64 << 20
 TRACE_BYTES_PER_RAY = 128

@@ -142,6 +142,24 @@ def test_huge_triangles_are_split_and_duplicated(builder):
     assert bvh.stats()["duplication"] == pytest.approx(len(bvh.prim_index) / len(f))
 
 
+def test_dsbvh_keeps_to_its_reference_budget():
+    """Many huge triangles, which spatial splits duplicate into every node they cross: the
+    budget stops the splits, and the tree is still valid and hits what brute force hits."""
+    v, f = random_soup(3000, seed=10, size=0.05)
+    v, f = with_huge_triangles(2 * v - 1, f, k=30, span=1.0)   # 30 triangles across everything
+    free = dk.build(v, f, builder="dsbvh", cache=False)
+    assert free.stats()["duplication"] > 1.3
+    for budget in (1.0, 1.1):
+        bvh = dk.build(v, f, builder="dsbvh", max_duplication=budget, cache=False)
+        check_clipped_tree(bvh, v, f)
+        assert len(bvh.prim_index) <= budget * len(f)
+        o, d = rays(11, 2000, v)
+        h = dk.trace(dk.pack(bvh), dk.Rays.from_numpy(o, d)).numpy()
+        assert len(unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])) == 0
+    with pytest.raises(ValueError, match="max_duplication >= 1"):
+        dk.build(v, f, builder="dsbvh", max_duplication=0.5, cache=False)
+
+
 # --- SAH quality ---------------------------------------------------------------------------------
 
 

@@ -181,10 +181,11 @@ class _Level:
 
 
 def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: float, triangle_cost: float,
-                      max_leaf_size: int, max_spatial_depth: int, progress=None):
+                      max_leaf_size: int, max_spatial_depth: int, max_duplication: float, progress=None):
     """(left, right, ids, lo, hi): the binary hierarchy (device_tree's form: inner nodes
     0..n-2, reference k as node n - 1 + k) over the n references it made of the primitives
-    ``ids`` with boxes ``lo``, ``hi`` (see module)."""
+    ``ids`` with boxes ``lo``, ``hi`` (see module); spatial splits stop at the level that would
+    take the references past ``max_duplication`` times the primitives."""
     t = plain_types()
     m_tri = int(np.shape(faces)[0])
     v = upload(np.asarray(vertices, np.float32), t.Float) if m_tri else t.Float(0.0)
@@ -204,6 +205,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
     out_ids, out_lo, out_hi = [], [], []
     links = []                                  # (parent inner id, is right, child value) per level
     next_inner, next_ref, depth, shown = 0, 0, 0, 0.0
+    budget, spatial_on = int(max_duplication * n0), True
     while level.m:
         if depth == MAX_LEVELS:
             raise RuntimeError("the device SBVH did not converge (a level's children as large as their parents)")
@@ -289,7 +291,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         # Spatial bins over the node's box, where the object split's children overlap.
         area = scaled_half_area(*nbox.get(dr.arange(t.UInt32, m)), scale)
         leafish = t.Float(cnt) * float(triangle_cost) * area
-        candidate = split & (o_overlap >= min_overlap) & (o_overlap > 0) & (depth < max_spatial_depth)
+        candidate = split & (o_overlap >= min_overlap) & (o_overlap > 0) & (depth < max_spatial_depth) & spatial_on
         s_axis, s_best, s_split = dr.zeros(t.UInt32, m), dr.full(t.Float, float("inf"), m), dr.zeros(t.UInt32, m)
         if dr.any(candidate):
             sel = dr.compress(dr.gather(t.Bool, candidate, node))
@@ -362,6 +364,8 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             dr.scatter_reduce(dr.ReduceOp.Add, n_r, 1, node, go_right)
             dr.eval(go_left, go_right, lb_lo, lb_hi, rb_lo, rb_hi, n_l, n_r)
             bad = (kind == 1) & ((n_l == 0) | (n_r == 0) | (n_l >= cnt) | (n_r >= cnt))
+            if next_ref + int(dr.sum(n_l + n_r).numpy()[0]) > budget:
+                bad, spatial_on = kind == 1, False      # over the reference budget: no more spatial splits
             if not dr.any(bad):
                 break
             kind = dr.select(bad, t.UInt32(dr.select(dr.isfinite(o_best), 0, 2)), kind)
@@ -410,21 +414,25 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
 
 def build_dsbvh(vertices, faces, *, max_leaf_size: int = 8, max_depth: int = MAX_DEPTH, node_cost: float = 1.0,
                 triangle_cost: float = 1.0, alpha: float = 1e-5, max_spatial_depth: int = 48,
-                optimize: str = "none", progress=None, extra_boxes=None) -> BVH:
+                max_duplication: float = 2.0, optimize: str = "none", progress=None, extra_boxes=None) -> BVH:
     """Build a spatial split BVH on the active Dr.Jit backend (see module): spatial splits
     in nodes less than ``max_spatial_depth`` levels deep whose best object split's children
-    overlap by at least ``alpha`` times the root's surface area; ``optimize="treelet"``
+    overlap by at least ``alpha`` times the root's surface area, until the references would
+    exceed ``max_duplication`` times the primitives (a bound on memory); ``optimize="treelet"``
     restructures the hierarchy; SAH leaves of at most ``max_leaf_size`` references. A
     triangle can be listed in several leaves. A tree deeper than ``max_depth`` is an error."""
     from .device_tree import device_build
     options = dict(max_leaf_size=int(max_leaf_size), max_depth=int(max_depth), node_cost=float(node_cost),
                    triangle_cost=float(triangle_cost), alpha=float(alpha), max_spatial_depth=int(max_spatial_depth),
+                   max_duplication=float(max_duplication),
                    optimize=str(optimize))
-    if not options["alpha"] >= 0 or options["max_spatial_depth"] < 0:
-        raise ValueError(f"build_dsbvh needs alpha >= 0 and max_spatial_depth >= 0, got {options}")
+    if not options["alpha"] >= 0 or options["max_spatial_depth"] < 0 or not options["max_duplication"] >= 1:
+        raise ValueError(f"build_dsbvh needs alpha >= 0, max_spatial_depth >= 0 and max_duplication >= 1, "
+                         f"got {options}")
 
     def hierarchy(ids, lo, hi, step):
         return spatial_hierarchy(vertices, faces, ids, lo, hi, alpha=options["alpha"], node_cost=options["node_cost"],
                                  triangle_cost=options["triangle_cost"], max_leaf_size=options["max_leaf_size"],
-                                 max_spatial_depth=options["max_spatial_depth"], progress=step)
+                                 max_spatial_depth=options["max_spatial_depth"],
+                                 max_duplication=options["max_duplication"], progress=step)
     return device_build("dsbvh", vertices, faces, options, hierarchy, progress, extra_boxes, references=True)
