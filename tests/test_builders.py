@@ -20,6 +20,17 @@ DEVICE_BUILDERS = ("lbvh", "ploc", "lbvh+treelet", "ploc+treelet", "ploc+split",
 SAH_TOLERANCE = 1.02
 
 
+def quick_first(values, keep: int = 1):
+    """``values`` as pytest params, those after the first ``keep`` marked slow: the quick loop
+    (-m "not slow") runs a few cases of a test, the full run all."""
+    return [pytest.param(v, marks=pytest.mark.slow) if i >= keep else v for i, v in enumerate(values)]
+
+
+def combined(builders):
+    """Builders with a suffix (their bases run in the quick loop), marked slow."""
+    return [pytest.param(b, marks=pytest.mark.slow) if "+" in b else b for b in builders]
+
+
 def with_huge_triangles(v, f, k=4, span=3.0):
     """The soup plus k triangles spanning the whole scene, diagonally."""
     rng = np.random.default_rng(17)
@@ -49,7 +60,7 @@ def test_shared_vertex_meshes_with_degenerates(builder, grid):
     check_any(builder, dk.build(v, f, builder=builder, cache=False), v, f)
 
 
-@pytest.mark.parametrize("builder", ("sweep", "sbvh") + DEVICE_BUILDERS)
+@pytest.mark.parametrize("builder", combined(("sweep", "sbvh") + DEVICE_BUILDERS))
 def test_awkward_inputs(builder):
     cases = []
     v = np.zeros((3, 3), np.float32)
@@ -91,7 +102,7 @@ def test_device_builders_refuse_trees_deeper_than_max_depth(builder):
 
 
 @pytest.mark.parametrize("builder", DEVICE_BUILDERS)
-@pytest.mark.parametrize("max_leaf_size", [1, 2, 5])
+@pytest.mark.parametrize("max_leaf_size", quick_first([1, 2, 5]))
 def test_leaf_size_limit_device(builder, max_leaf_size):
     v, f = random_soup(2000, seed=6, size=0.3)    # large overlapping triangles: the SAH wants big leaves
     bvh = dk.build(v, f, builder=builder, max_leaf_size=max_leaf_size, cache=False)
@@ -110,7 +121,7 @@ def test_leaf_size_limit_sbvh(max_leaf_size):
 
 
 @pytest.mark.parametrize("builder", BUILDER_NAMES)
-@pytest.mark.parametrize("scene", ["soup", "degenerate", "huge"])
+@pytest.mark.parametrize("scene", ["huge"] + quick_first(["soup", "degenerate"], keep=0))
 def test_hits_match_brute_force(builder, scene):
     if scene == "soup":
         v, f = soup(21)
@@ -204,7 +215,7 @@ def test_sah_ordering_on_sibenik(shared_scene):
 
 
 @pytest.mark.parametrize("builder", ("lbvh", "ploc", "sah", "sweep", "sbvh"))
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", quick_first(range(3)))
 def test_treelet_restructuring_never_raises_the_sah_cost(builder, seed):
     v, f = with_huge_triangles(*random_soup(4000, seed=seed, size=0.05 * (seed + 1)))
     plain = dk.build(v, f, builder=builder, cache=False)
@@ -276,7 +287,7 @@ def test_builder_names_with_suffix():
 # --- determinism, options, cache ----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("builder", ("sweep", "sbvh") + DEVICE_BUILDERS)
+@pytest.mark.parametrize("builder", combined(("sweep", "sbvh") + DEVICE_BUILDERS))
 def test_deterministic(builder):
     v, f = with_huge_triangles(*random_soup(1500, seed=12, size=0.1))
     a = dk.build(v, f, builder=builder, cache=False)

@@ -24,10 +24,12 @@ def scene(kind):
 
 
 def _kind_K():
-    """Every scene at every K; the soup's wide packets (the slowest cases) only in the full run."""
+    """Every scene at every K; the widest packets, and the soup's at K = 8 (the slowest cases),
+    only in the full run."""
     for kind in ("soup", "degenerate", "far"):
         for K in (4, 8, 16):
-            yield pytest.param(kind, K, marks=pytest.mark.slow if kind == "soup" and K > 4 else ())
+            slow = K == 16 or (kind == "soup" and K > 4)
+            yield pytest.param(kind, K, marks=pytest.mark.slow if slow else ())
 
 
 @pytest.mark.parametrize("kind,K", list(_kind_K()))
