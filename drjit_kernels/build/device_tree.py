@@ -43,7 +43,7 @@ class Nodes:
     def __init__(self, t, left, right, lo, hi, sah, max_leaf_size: int, area, cost_type):
         n = len(lo.x)
         total = 2 * n - 1
-        prims = n - 1 + dr.arange(t.UInt32, n)
+        prims = dr.opaque(t.UInt32, n - 1) + dr.arange(t.UInt32, n)
         self.t, self.n, self.left, self.right = t, n, left, right
         self.sah, self.max_leaf_size, self.area = sah, max_leaf_size, area
         self.lo, self.hi = dr.zeros(t.Float, 3 * total), dr.zeros(t.Float, 3 * total)
@@ -66,7 +66,7 @@ class Nodes:
         with a pass boundary instead of a memory fence)."""
         t = self.t
         arrivals = dr.zeros(t.UInt32, self.n - 1)
-        frontier = self.n - 1 + dr.arange(t.UInt32, self.n)
+        frontier = dr.opaque(t.UInt32, self.n - 1) + dr.arange(t.UInt32, self.n)
         while True:
             up = dr.gather(t.UInt32, self.parent, frontier)
             old = dr.scatter_inc(arrivals, up)
@@ -109,7 +109,7 @@ def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, no
     t = plain_types()
     n = len(ids)
     nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, half_area64, t.Float64)
-    inner = dr.arange(t.UInt32, 2 * n - 1) < n - 1
+    inner = dr.arange(t.UInt32, 2 * n - 1) < dr.opaque(t.UInt32, n - 1)
     size = dr.select(inner, 0, t.UInt32(1))
     as_leaf = ~inner
     dr.eval(size, as_leaf)
@@ -138,14 +138,15 @@ def _emit(t, n, n_out, left, right, ids, nlo, nhi, cnt, size, as_leaf, progress)
     fn = t.UInt32(0)
     slot, pair, first, depth, kept = t.UInt32(0), t.UInt32(1), t.UInt32(0), t.UInt32(0), t.Bool(True)
     max_depth, placed = 0, 0
+    first_prim = dr.opaque(t.UInt32, n - 1)        # not a literal: one kernel per level for every scene
     while len(fn):
-        is_prim = fn >= n - 1
+        is_prim = fn >= first_prim
         leaf_here = kept & dr.gather(t.Bool, as_leaf, fn)
         dr.scatter(o_lo, dr.gather(t.Array3f, nlo, fn), slot, kept)
         dr.scatter(o_hi, dr.gather(t.Array3f, nhi, fn), slot, kept)
         dr.scatter(o_first, first, slot, leaf_here)
         dr.scatter(o_count, dr.gather(t.UInt32, cnt, fn), slot, leaf_here)
-        dr.scatter(prim_index, dr.gather(t.UInt32, ids, fn - (n - 1), is_prim), first, is_prim)
+        dr.scatter(prim_index, dr.gather(t.UInt32, ids, fn - first_prim, is_prim), first, is_prim)
         go = ~is_prim
         split = go & kept & ~leaf_here
         dr.scatter(o_left, t.Int32(pair), slot, split)

@@ -192,13 +192,16 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
     f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32) if m_tri else t.UInt32(0, 0, 0)
 
     def corners(ref_ids):
-        tri = dr.select(ref_ids < m_tri, ref_ids, 0)
+        tri = dr.select(ref_ids < tri_count, ref_ids, 0)
         return [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri + k)) for k in range(3)]
 
     scale = inverse_extent(lo, hi)
     root_lo = t.Array3f(dr.min(lo.x), dr.min(lo.y), dr.min(lo.z))
     root_hi = t.Array3f(dr.max(hi.x), dr.max(hi.y), dr.max(hi.z))
-    min_overlap = float(alpha) * float(scaled_half_area(root_lo, root_hi, scale).numpy()[0])
+    # Values that differ from scene to scene or level to level enter the kernels as opaque
+    # scalars (a Python number would be a literal, and each new one a new kernel to compile).
+    tri_count = dr.opaque(t.UInt32, m_tri)
+    min_overlap = dr.opaque(t.Float, float(alpha) * float(scaled_half_area(root_lo, root_hi, scale).numpy()[0]))
     n0 = len(ids)
     level = _Level(ids, t.Array3f(lo), t.Array3f(hi), dr.zeros(t.UInt32, n0), 1)
     parent, is_right = dr.full(t.UInt32, 0xFFFFFFFF, 1), dr.zeros(t.Bool, 1)
@@ -222,8 +225,8 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
 
         leaf = cnt == 1
         split = ~leaf
-        inner_id = next_inner + dr.prefix_sum(t.UInt32(split))
-        leaf_slot = next_ref + dr.prefix_sum(t.UInt32(leaf))
+        inner_id = dr.opaque(t.UInt32, next_inner) + dr.prefix_sum(t.UInt32(split))
+        leaf_slot = dr.opaque(t.UInt32, next_ref) + dr.prefix_sum(t.UInt32(leaf))
         value = dr.select(leaf, leaf_slot | _TAG, inner_id)
         dr.eval(inner_id, leaf_slot, value)
         if depth:
@@ -297,7 +300,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             sel = dr.compress(dr.gather(t.Bool, candidate, node))
             s_ids, s_lo, s_hi, s_node = (dr.gather(type(x), x, sel) for x in (level.ids, level.lo, level.hi, node))
             p = corners(s_ids)
-            is_tri = s_ids < m_tri
+            is_tri = s_ids < tri_count
             sbins, sent, sext = _Boxes(t, n_bins), dr.zeros(t.UInt32, n_bins), dr.zeros(t.UInt32, n_bins)
             for k in range(3):
                 s = 3 * s_node + k
@@ -347,7 +350,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                                                            (level.ids, level.lo, level.hi, r_axis, r_plane, s))
                 pos = dr.fma(t.Float(c_plane + 1), dr.gather(t.Float, n_step, c_s), dr.gather(t.Float, n_lo_a, c_s))
                 a_lo, a_hi = _component(c_lo, c_axis), _component(c_hi, c_axis)
-                l_lo, l_hi, rr_lo, rr_hi = _cut(t, corners(c_ids), c_ids < m_tri, c_axis, pos, c_lo, c_hi)
+                l_lo, l_hi, rr_lo, rr_hi = _cut(t, corners(c_ids), c_ids < tri_count, c_axis, pos, c_lo, c_hi)
                 l_ok, r_ok = _valid(l_lo, l_hi), _valid(rr_lo, rr_hi)
                 whole_left, whole_right = a_hi <= pos, a_lo >= pos
                 sp_left = whole_left | (~whole_right & (l_ok | ~r_ok))
@@ -401,7 +404,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
     n = next_ref
     left, right = dr.zeros(t.UInt32, n - 1), dr.zeros(t.UInt32, n - 1)
     for par, rgt, val in links:
-        child = dr.select((val & _TAG) != 0, (n - 1) + (val & ~t.UInt32(_TAG)), val)
+        child = dr.select((val & _TAG) != 0, dr.opaque(t.UInt32, n - 1) + (val & ~t.UInt32(_TAG)), val)
         dr.scatter(left, child, par, ~rgt)
         dr.scatter(right, child, par, rgt)
     cat = lambda parts: parts[0] if len(parts) == 1 else dr.concat(parts)

@@ -36,14 +36,16 @@ def radix_tree(codes, n):
     over ``codes`` (UInt64, sorted), as node ids (inner k, primitive k as n - 1 + k)."""
     t = plain_types()
     i = dr.arange(t.Int32, n - 1)
+    size = n
+    n = dr.opaque(t.Int32, size)            # not a literal: one kernel for every scene
     ki = dr.gather(t.UInt64, codes, t.UInt32(i))
     d = dr.select(_delta(t, codes, n, ki, i, i + 1) > _delta(t, codes, n, ki, i, i - 1), 1, -1)
     d = t.Int32(d)
     delta_min = _delta(t, codes, n, ki, i, i - d)
-    lmax = dr.full(t.Int32, 2, n - 1)
+    lmax = dr.full(t.Int32, 2, size - 1)
     while _delta(t, codes, n, ki, i, i + lmax * d) > delta_min:
         lmax *= 2
-    length = dr.zeros(t.Int32, n - 1)
+    length = dr.zeros(t.Int32, size - 1)
     step = lmax >> 1
     while step >= 1:
         if _delta(t, codes, n, ki, i, i + (length + step) * d) > delta_min:
@@ -51,10 +53,10 @@ def radix_tree(codes, n):
         step >>= 1
     j = i + length * d
     delta_node = _delta(t, codes, n, ki, i, j)
-    s = dr.zeros(t.Int32, n - 1)
-    div = dr.full(t.Int32, 2, n - 1)
+    s = dr.zeros(t.Int32, size - 1)
+    div = dr.full(t.Int32, 2, size - 1)
     step = (length + 1) >> 1
-    searching = dr.full(t.Bool, True, n - 1)
+    searching = dr.full(t.Bool, True, size - 1)
     while searching:
         if _delta(t, codes, n, ki, i, i + (s + step) * d) > delta_node:
             s += step

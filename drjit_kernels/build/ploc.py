@@ -32,6 +32,7 @@ def nearest_neighbours(c_lo, c_hi, m, radius, scale):
     overflow nor underflow float32 at any scene scale."""
     t = plain_types()
     i = dr.arange(t.Int32, m)
+    count = dr.opaque(t.Int32, m)           # not a literal: m changes every iteration
     lo_i, hi_i = dr.gather(t.Array3f, c_lo, t.UInt32(i)), dr.gather(t.Array3f, c_hi, t.UInt32(i))
     best_area = dr.full(t.Float, float("inf"), m)
     best = dr.full(t.Int32, -1, m)
@@ -39,7 +40,7 @@ def nearest_neighbours(c_lo, c_hi, m, radius, scale):
     k = dr.full(t.Int32, -radius, m)
     while k <= radius:
         j = i + k
-        if (k != 0) & (j >= 0) & (j < m):
+        if (k != 0) & (j >= 0) & (j < count):
             ju = t.UInt32(j)
             area = scaled_half_area(dr.minimum(lo_i, dr.gather(t.Array3f, c_lo, ju)),
                               dr.maximum(hi_i, dr.gather(t.Array3f, c_hi, ju)), scale)
@@ -58,7 +59,7 @@ def ploc_hierarchy(lo, hi, radius: int, progress=None):
     t = plain_types()
     n = len(lo.x)
     left, right = dr.zeros(t.UInt32, n - 1), dr.zeros(t.UInt32, n - 1)
-    node = n - 1 + dr.arange(t.UInt32, n)
+    node = dr.opaque(t.UInt32, n - 1) + dr.arange(t.UInt32, n)
     c_lo, c_hi = t.Array3f(lo), t.Array3f(hi)
     next_id = n - 2
     scale = inverse_extent(lo, hi)
@@ -71,7 +72,7 @@ def ploc_hierarchy(lo, hi, radius: int, progress=None):
         mutual = nnn == i
         merge = mutual & (i < nn)
         rank = dr.prefix_sum(t.UInt32(merge))
-        new_id = next_id - rank
+        new_id = dr.opaque(t.UInt32, next_id) - rank
         partner = t.UInt32(dr.select(merge, nn, 0))
         dr.scatter(left, node, new_id, merge)
         dr.scatter(right, dr.gather(t.UInt32, node, partner, merge), new_id, merge)
