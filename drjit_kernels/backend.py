@@ -75,3 +75,20 @@ def upload(a: np.ndarray, dtype):
     out = dtype(flat)
     dr.eval(out)
     return out
+
+
+def concat(parts):
+    """The 1D arrays ``parts`` (one type) one after another. Unlike dr.concat, the offsets
+    enter the kernels as opaque values, so that parts of new sizes compile no new kernel."""
+    parts = [p for p in parts if dr.width(p)] or parts[:1]
+    if len(parts) == 1:
+        return parts[0]
+    kind = type(parts[0])
+    index = dr.uint32_array_t(kind)
+    out = dr.zeros(kind, sum(dr.width(p) for p in parts))
+    offset = 0
+    for p in parts:
+        dr.scatter(out, p, dr.opaque(index, offset) + dr.arange(index, dr.width(p)))
+        offset += dr.width(p)
+    dr.eval(out)
+    return out

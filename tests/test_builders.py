@@ -110,6 +110,21 @@ def test_leaf_size_limit_device(builder, max_leaf_size):
     assert bvh.count.max() == max_leaf_size if max_leaf_size <= 2 else bvh.count.max() > 2
 
 
+@pytest.mark.parametrize("builder", ("lbvh+treelet", "ploc", "ploc+split", "dsbvh+treelet"))
+def test_a_new_scene_compiles_no_new_kernel(builder):
+    """The device builders pass the counts that change with the scene and the iteration as
+    opaque values: a second scene of another size runs the kernels the first compiled (a count
+    as a literal makes a new kernel to compile on every scene and iteration). Fresh sizes each
+    run, so that Dr.Jit's disk cache of an earlier run cannot hide one."""
+    import drjit as dr
+    n1, n2 = (int(x) for x in np.random.default_rng().choice(np.arange(1500, 3000), 2, replace=False))
+    dk.build(*with_huge_triangles(*random_soup(n1, seed=1)), builder=builder, cache=False)
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        dk.build(*with_huge_triangles(*random_soup(n2, seed=2)), builder=builder, cache=False)
+        compiled = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT and not k["cache_hit"]]
+    assert not compiled, f"{len(compiled)} kernels compiled for a scene of {n2} triangles after one of {n1}"
+
+
 @pytest.mark.parametrize("max_leaf_size", [1, 3])
 def test_leaf_size_limit_sbvh(max_leaf_size):
     v, f = with_huge_triangles(*random_soup(400, seed=4, size=0.3))

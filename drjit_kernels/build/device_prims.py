@@ -12,7 +12,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import plain_types, upload
+from ..backend import concat, plain_types, upload
 
 MORTON_BITS = 21
 """Bits per axis of the Morton codes (3 x 21 = 63 of a UInt64)."""
@@ -69,8 +69,8 @@ def primitive_boxes(vertices, faces, extra_boxes=None):
 
 
 def _concat(t, a, b):
-    """a followed by b (1D arrays of one type; dr.concat refuses an empty part)."""
-    return b if not dr.width(a) else dr.concat([a, b])
+    """a followed by b (1D arrays of one type)."""
+    return concat([a, b])
 
 
 def _concat3(t, a, b):

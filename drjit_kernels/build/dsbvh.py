@@ -31,7 +31,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import plain_types, upload
+from ..backend import concat as cat, plain_types, upload
 from .bvh import BVH, MAX_DEPTH
 from .device_prims import primitive_boxes, scaled_half_area, inverse_extent
 from .presplit import _side_boxes, _valid
@@ -43,6 +43,10 @@ MAX_LEVELS = 1 << 16
 """A guard: each level's children hold fewer references than their parents."""
 
 _TAG = 0x80000000          # a child entry that is a leaf: its reference's slot, tagged
+_MODE = dr.ReduceMode.Local
+"""Atomics reduced within a SIMD vector first (references sorted by node share targets). Not
+Auto: on LLVM it expands small targets per thread with their size in the kernel, a new
+kernel to compile for every size."""
 _EMPTY_LO, _EMPTY_HI = 0xFFFFFFFF, 0
 
 
@@ -68,8 +72,8 @@ class _Boxes:
     def add(self, slot, lo, hi, active=True):
         t = self.t
         for k in range(3):
-            dr.scatter_reduce(dr.ReduceOp.Min, self.lo, _key(t, lo[k]), 3 * slot + k, active)
-            dr.scatter_reduce(dr.ReduceOp.Max, self.hi, _key(t, hi[k]), 3 * slot + k, active)
+            dr.scatter_reduce(dr.ReduceOp.Min, self.lo, _key(t, lo[k]), 3 * slot + k, active, mode=_MODE)
+            dr.scatter_reduce(dr.ReduceOp.Max, self.hi, _key(t, hi[k]), 3 * slot + k, active, mode=_MODE)
 
     def get(self, slot, active=True):
         """(lo, hi) of ``slot``; +inf / -inf where nothing was added."""
@@ -215,7 +219,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         m, r = level.m, dr.width(level.ids)
         node = level.node
         cnt = dr.zeros(t.UInt32, m)
-        dr.scatter_reduce(dr.ReduceOp.Add, cnt, 1, node)
+        dr.scatter_reduce(dr.ReduceOp.Add, cnt, 1, node, mode=_MODE)
         nbox, cbox = _Boxes(t, m), _Boxes(t, m)
         nbox.add(node, level.lo, level.hi)
         centre = level.lo * 0.5 + level.hi * 0.5
@@ -269,7 +273,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             s = 3 * node + k
             b = _bin(t, centre[k], dr.gather(t.Float, c_lo_a, s), dr.gather(t.Float, c_scale, s), r_nb)
             slot = dr.gather(t.UInt32, lane_first, s) + b
-            dr.scatter_reduce(dr.ReduceOp.Add, ocnt, 1, slot)
+            dr.scatter_reduce(dr.ReduceOp.Add, ocnt, 1, slot, mode=_MODE)
             obins.add(slot, level.lo, level.hi)
         dr.eval(ocnt)
         obins.eval()
@@ -310,8 +314,8 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                 first = dr.gather(t.UInt32, lane_first, s)
                 b0 = _bin(t, s_lo[k], a_lo, a_scale, s_nb)
                 b1 = dr.maximum(_bin(t, s_hi[k], a_lo, a_scale, s_nb), b0)
-                dr.scatter_reduce(dr.ReduceOp.Add, sent, 1, first + b0)
-                dr.scatter_reduce(dr.ReduceOp.Add, sext, 1, first + b1)
+                dr.scatter_reduce(dr.ReduceOp.Add, sent, 1, first + b0, mode=_MODE)
+                dr.scatter_reduce(dr.ReduceOp.Add, sext, 1, first + b1, mode=_MODE)
                 _chop(t, p, is_tri, t.UInt32(k), s_lo, s_hi, b0, b1, a_lo, dr.gather(t.Float, n_step, s), first, sbins)
                 dr.eval(sent, sext)
                 sbins.eval()
@@ -331,7 +335,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         # Partition; a spatial split whose children came out empty or whole falls back.
         rank = dr.arange(t.UInt32, r)
         first_ref = dr.full(t.UInt32, 0xFFFFFFFF, m)
-        dr.scatter_reduce(dr.ReduceOp.Min, first_ref, rank, node)
+        dr.scatter_reduce(dr.ReduceOp.Min, first_ref, rank, node, mode=_MODE)
         rank -= dr.gather(t.UInt32, first_ref, node)
         for attempt in range(2):
             r_kind = dr.gather(t.UInt32, kind, node, ~ref_leaf)
@@ -363,8 +367,8 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                 dr.scatter(rb_lo, dr.select(both, rr_lo, c_lo), cut)
                 dr.scatter(rb_hi, dr.select(both, rr_hi, c_hi), cut)
             n_l, n_r = dr.zeros(t.UInt32, m), dr.zeros(t.UInt32, m)
-            dr.scatter_reduce(dr.ReduceOp.Add, n_l, 1, node, go_left)
-            dr.scatter_reduce(dr.ReduceOp.Add, n_r, 1, node, go_right)
+            dr.scatter_reduce(dr.ReduceOp.Add, n_l, 1, node, go_left, mode=_MODE)
+            dr.scatter_reduce(dr.ReduceOp.Add, n_r, 1, node, go_right, mode=_MODE)
             dr.eval(go_left, go_right, lb_lo, lb_hi, rb_lo, rb_hi, n_l, n_r)
             bad = (kind == 1) & ((n_l == 0) | (n_r == 0) | (n_l >= cnt) | (n_r >= cnt))
             if next_ref + int(dr.sum(n_l + n_r).numpy()[0]) > budget:
@@ -407,7 +411,6 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         child = dr.select((val & _TAG) != 0, dr.opaque(t.UInt32, n - 1) + (val & ~t.UInt32(_TAG)), val)
         dr.scatter(left, child, par, ~rgt)
         dr.scatter(right, child, par, rgt)
-    cat = lambda parts: parts[0] if len(parts) == 1 else dr.concat(parts)
     ids = cat(out_ids)
     lo = t.Array3f(*[cat([x[k] for x in out_lo]) for k in range(3)])
     hi = t.Array3f(*[cat([x[k] for x in out_hi]) for k in range(3)])

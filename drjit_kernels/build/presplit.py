@@ -25,7 +25,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import plain_types, upload
+from ..backend import concat as cat, plain_types, upload
 from .device_prims import MORTON_BITS, inverse_extent
 
 KARRAS_AILA_FRACTION = 0.3
@@ -124,7 +124,7 @@ def presplit(vertices, faces, ids, lo, hi, fraction: float = KARRAS_AILA_FRACTIO
         return ids, lo, hi
     v = upload(np.asarray(vertices, np.float32), t.Float)
     f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
-    is_tri = ids < m
+    is_tri = ids < dr.opaque(t.UInt32, m)       # not a literal: one kernel for every scene
     tri = dr.select(is_tri, ids, 0)
 
     def corners(tri_ids):
@@ -185,7 +185,6 @@ def presplit(vertices, faces, ids, lo, hi, fraction: float = KARRAS_AILA_FRACTIO
         ids, lo, hi, count = (dr.gather(type(x), x, alive) for x in (c_ids, c_lo, c_hi, c_count))
         dr.eval(ids, lo, hi, count)
         level += 1
-    cat = lambda parts: parts[0] if len(parts) == 1 else dr.concat(parts)
     out_lo = t.Array3f(*[cat([x[k] for x in done_lo]) for k in range(3)])
     out_hi = t.Array3f(*[cat([x[k] for x in done_hi]) for k in range(3)])
     out = cat(done_ids), out_lo, out_hi
