@@ -12,14 +12,15 @@ All nodes of a level are split at once; the Python loop runs over levels. Per le
 - where the best object split's children overlap by at least ``alpha`` times the root's
   surface area, spatial bins over the node's box: each reference enters the bin of its
   box's minimum, leaves the bin of its maximum, and adds to every bin it spans the box of
-  its triangle's part in that bin (cut off bin by bin, as presplit._side_boxes cuts:
+  its triangle's part in that bin (cut off bin by bin, as presplit.side_boxes cuts:
   the vertices and edge crossings on each side, clipped to the reference's box);
 - one lane per node and axis sweeps its bins from the right and from the left for the
   cheapest plane, C_node A + C_tri (A_L N_L + A_R N_R) (sah.SahCost);
 - the node takes the cheaper split; a reference of a spatial split that straddles the plane
   goes to both children with its part on each side. A spatial split that would leave a
   child empty or as large as its parent falls back to the object split, a node with no
-  valid split (all centres in one bin) to halving its references in order.
+  valid split (all centres in one bin) to halving its references in order; spatial splits stop
+  where the references would pass ``max_duplication`` times the primitives.
 
 The references are split down to one per leaf; device_tree.finish then collapses the
 hierarchy into SAH leaves of at most ``max_leaf_size`` as for LBVH and PLOC, after treelet
@@ -33,8 +34,8 @@ import numpy as np
 
 from ..backend import concat as cat, plain_types, upload
 from .bvh import BVH, MAX_DEPTH
-from .device_prims import primitive_boxes, scaled_half_area, inverse_extent
-from .presplit import _side_boxes, _valid
+from .device_prims import inverse_extent, scaled_half_area
+from .presplit import nonempty, side_boxes
 
 BINS = 32
 """Bins per axis of a node with at least that many references (object and spatial)."""
@@ -151,7 +152,7 @@ def _sweep(t, first, nb, cnt_left, cnt_right, boxes, limit, scale):
 def _cut(t, p, is_tri, axis, pos, lo, hi):
     """Both sides' boxes of a reference (triangle ``p`` within [lo, hi], or a box where not
     ``is_tri``) at the plane ``pos`` along ``axis``."""
-    l_lo, l_hi, r_lo, r_hi = _side_boxes(t, p, axis, pos, lo, hi)
+    l_lo, l_hi, r_lo, r_hi = side_boxes(t, p, axis, pos, lo, hi)
     bl_hi, br_lo = t.Array3f(hi), t.Array3f(lo)
     for k in range(3):
         bl_hi[k] = dr.select(axis == k, dr.minimum(hi[k], pos), hi[k])
@@ -170,8 +171,8 @@ def _chop(t, p, is_tri, axis, lo, hi, b0, b1, n_lo, step, first, boxes):
     while alive & (b < b1):
         pos = dr.fma(t.Float(b + 1), step, n_lo)
         l_lo, l_hi, r_lo, r_hi = _cut(t, p, is_tri, axis, pos, plo, phi)
-        boxes.add(first + b, l_lo, l_hi, _valid(l_lo, l_hi))
-        alive = _valid(r_lo, r_hi)
+        boxes.add(first + b, l_lo, l_hi, nonempty(l_lo, l_hi))
+        alive = nonempty(r_lo, r_hi)
         plo, phi = r_lo, r_hi
         b += 1
     boxes.add(first + b, plo, phi, alive)
@@ -283,7 +284,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         dr.eval(o_cost, o_b, o_llo, o_lhi, o_rlo, o_rhi)
         overlap = dr.select(dr.isfinite(o_cost),
                             scaled_half_area(dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi), scale), 0.0)
-        overlap = dr.select(_valid(dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi)), overlap, 0.0)
+        overlap = dr.select(nonempty(dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi)), overlap, 0.0)
 
         def best_axis(cost):
             c = [dr.gather(t.Float, cost, 3 * dr.arange(t.UInt32, m) + k) for k in range(3)]
@@ -355,7 +356,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                 pos = dr.fma(t.Float(c_plane + 1), dr.gather(t.Float, n_step, c_s), dr.gather(t.Float, n_lo_a, c_s))
                 a_lo, a_hi = _component(c_lo, c_axis), _component(c_hi, c_axis)
                 l_lo, l_hi, rr_lo, rr_hi = _cut(t, corners(c_ids), c_ids < tri_count, c_axis, pos, c_lo, c_hi)
-                l_ok, r_ok = _valid(l_lo, l_hi), _valid(rr_lo, rr_hi)
+                l_ok, r_ok = nonempty(l_lo, l_hi), nonempty(rr_lo, rr_hi)
                 whole_left, whole_right = a_hi <= pos, a_lo >= pos
                 sp_left = whole_left | (~whole_right & (l_ok | ~r_ok))
                 sp_right = ~whole_left & (whole_right | r_ok)

@@ -83,7 +83,7 @@ def _priority(t, p0, p1, p2, lo, hi, g_lo, g_ext, scale):
     return dr.cbrt(dr.maximum(weight * (box_area - ideal), 0.0))
 
 
-def _side_boxes(t, p, axis, pos, lo, hi):
+def side_boxes(t, p, axis, pos, lo, hi):
     """The boxes of the triangle ``p`` (three Array3f) on either side of the plane ``pos``
     along ``axis``, clipped to [lo, hi] (empty boxes have lo > hi)."""
     inf = float("inf")
@@ -110,7 +110,8 @@ def _side_boxes(t, p, axis, pos, lo, hi):
     return l_lo, l_hi, r_lo, r_hi
 
 
-def _valid(lo, hi):
+def nonempty(lo, hi):
+    """Whether boxes hold a point (lo <= hi on every axis)."""
     return (lo.x <= hi.x) & (lo.y <= hi.y) & (lo.z <= hi.z)
 
 
@@ -160,8 +161,8 @@ def presplit(vertices, faces, ids, lo, hi, fraction: float = KARRAS_AILA_FRACTIO
         ids, lo, hi, count = (dr.gather(type(x), x, cut) for x in (ids, lo, hi, count))
         axis = _largest_axis(hi - lo)
         pos, _ = _grid_cut(t, lo, hi, axis, g_lo, g_ext)
-        l_lo, l_hi, r_lo, r_hi = _side_boxes(t, corners(ids), axis, pos, lo, hi)
-        l_ok, r_ok = _valid(l_lo, l_hi), _valid(r_lo, r_hi)
+        l_lo, l_hi, r_lo, r_hi = side_boxes(t, corners(ids), axis, pos, lo, hi)
+        l_ok, r_ok = nonempty(l_lo, l_hi), nonempty(r_lo, r_hi)
         l_ext, r_ext = dr.max(l_hi - l_lo), dr.max(r_hi - r_lo)
         l_ext, r_ext = dr.select(l_ok, dr.maximum(l_ext, 0.0), 0.0), dr.select(r_ok, dr.maximum(r_ext, 0.0), 0.0)
         both = l_ok & r_ok
