@@ -27,7 +27,7 @@ def quick_first(values, keep: int = 1):
 
 
 def combined(builders):
-    """Builders with a suffix (their bases run in the quick loop), marked slow."""
+    """Builders with a suffix (their bases run in the quick loop) as params marked slow."""
     return [pytest.param(b, marks=pytest.mark.slow) if "+" in b else b for b in builders]
 
 
@@ -42,7 +42,7 @@ def with_huge_triangles(v, f, k=4, span=3.0):
 
 
 @pytest.mark.parametrize("builder", BUILDER_NAMES)
-@pytest.mark.parametrize("n", [1, 2, 3, 9, 300, 3000])
+@pytest.mark.parametrize("n", quick_first([1, 2, 3, 9, 300, 3000], keep=5))
 def test_random_soup_is_valid(builder, n):
     v, f = random_soup(n, seed=n)
     bvh = dk.build(v, f, builder=builder, cache=False)
@@ -92,7 +92,7 @@ def test_depth_limit(builder, max_depth):
         dk.build(*random_soup(8 * 2 ** max_depth + 1, seed=1), builder=builder, max_depth=max_depth, cache=False)
 
 
-@pytest.mark.parametrize("builder", DEVICE_BUILDERS)
+@pytest.mark.parametrize("builder", combined(DEVICE_BUILDERS))
 def test_device_builders_refuse_trees_deeper_than_max_depth(builder):
     v, f = random_soup(3000, seed=5)
     bvh = dk.build(v, f, builder=builder, cache=False)
@@ -110,7 +110,7 @@ def test_leaf_size_limit_device(builder, max_leaf_size):
     assert bvh.count.max() == max_leaf_size if max_leaf_size <= 2 else bvh.count.max() > 2
 
 
-@pytest.mark.parametrize("builder", ("lbvh+treelet", "ploc", "ploc+split", "dsbvh+treelet"))
+@pytest.mark.parametrize("builder", ("ploc", "dsbvh+treelet") + tuple(combined(("lbvh+treelet", "ploc+split"))))
 def test_a_new_scene_compiles_no_new_kernel(builder):
     """The device builders pass the counts that change with the scene and the iteration as
     opaque values: a second scene of another size runs the kernels the first compiled (a count
@@ -135,7 +135,7 @@ def test_leaf_size_limit_sbvh(max_leaf_size):
 # --- hits identical to brute force ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("builder", BUILDER_NAMES)
+@pytest.mark.parametrize("builder", combined(BUILDER_NAMES))
 @pytest.mark.parametrize("scene", ["huge"] + quick_first(["soup", "degenerate"], keep=0))
 def test_hits_match_brute_force(builder, scene):
     if scene == "soup":

@@ -24,11 +24,11 @@ def scene(kind):
 
 
 def _kind_K():
-    """Every scene at every K; the widest packets, and the soup's at K = 8 (the slowest cases),
-    only in the full run."""
+    """Every scene at every K; in the quick loop packets of 4 only (the wider ones are the
+    slowest cases), in the full run all."""
     for kind in ("soup", "degenerate", "far"):
         for K in (4, 8, 16):
-            slow = K == 16 or (kind == "soup" and K > 4)
+            slow = K > 4
             yield pytest.param(kind, K, marks=pytest.mark.slow if slow else ())
 
 
