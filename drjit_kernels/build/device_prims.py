@@ -35,6 +35,23 @@ def scaled_half_area(lo, hi, scale):
     return e.x * e.y + e.z * (e.x + e.y)
 
 
+def triangle_corners(vertices, faces):
+    """The mesh on the device, as a function ids -> the three corners (Array3f) of those
+    triangles; an id of another primitive (>= M) reads triangle 0 (the caller masks it)."""
+    t = plain_types()
+    m = int(np.shape(faces)[0])
+    if not m:
+        return lambda ids: [dr.zeros(t.Array3f, dr.width(ids)) for _ in range(3)]
+    v = upload(np.asarray(vertices, np.float32), t.Float)
+    f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
+    count = dr.opaque(t.UInt32, m)          # not a literal: one kernel for every scene
+
+    def corners(ids):
+        tri = dr.select(ids < count, ids, 0)
+        return [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri + k)) for k in range(3)]
+    return corners
+
+
 def primitive_boxes(vertices, faces, extra_boxes=None):
     """(ids, lo, hi): the kept primitives' ids (UInt32; triangle id < M, extra box k as M + k)
     and their boxes (Array3f), on the device."""
@@ -43,10 +60,7 @@ def primitive_boxes(vertices, faces, extra_boxes=None):
     ids = t.UInt32()
     lo, hi = t.Array3f(), t.Array3f()
     if m:
-        v = upload(np.asarray(vertices, np.float32), t.Float)
-        f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
-        tri = dr.arange(t.UInt32, m)
-        p = [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri + k)) for k in range(3)]
+        p = triangle_corners(vertices, faces)(dr.arange(t.UInt32, m))
         finite = t.Bool(True)
         for q in p:
             finite &= dr.isfinite(q.x) & dr.isfinite(q.y) & dr.isfinite(q.z)
@@ -63,18 +77,13 @@ def primitive_boxes(vertices, faces, extra_boxes=None):
         ex_lo = t.Array3f(*[upload(b[k, keep], t.Float) for k in range(3)])
         ex_hi = t.Array3f(*[upload(b[3 + k, keep], t.Float) for k in range(3)])
         ex_ids = upload((m + keep).astype(np.uint32), t.UInt32)
-        ids, lo, hi = _concat(t, ids, ex_ids), _concat3(t, lo, ex_lo), _concat3(t, hi, ex_hi)
+        ids, lo, hi = concat([ids, ex_ids]), _concat3(t, lo, ex_lo), _concat3(t, hi, ex_hi)
     dr.eval(ids, lo, hi)
     return ids, lo, hi
 
 
-def _concat(t, a, b):
-    """a followed by b (1D arrays of one type)."""
-    return concat([a, b])
-
-
 def _concat3(t, a, b):
-    return t.Array3f(*[_concat(t, a[k], b[k]) for k in range(3)])
+    return t.Array3f(*[concat([a[k], b[k]]) for k in range(3)])
 
 
 def _spread21(x):

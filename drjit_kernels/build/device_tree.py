@@ -43,7 +43,8 @@ class Nodes:
     def __init__(self, t, left, right, lo, hi, sah, max_leaf_size: int, area, cost_type):
         n = len(lo.x)
         total = 2 * n - 1
-        prims = dr.opaque(t.UInt32, n - 1) + dr.arange(t.UInt32, n)
+        self.first_prim = dr.opaque(t.UInt32, n - 1)      # node of primitive 0 (not a literal)
+        prims = self.first_prim + dr.arange(t.UInt32, n)
         self.t, self.n, self.left, self.right = t, n, left, right
         self.sah, self.max_leaf_size, self.area = sah, max_leaf_size, area
         self.lo, self.hi = dr.zeros(t.Float, 3 * total), dr.zeros(t.Float, 3 * total)
@@ -66,7 +67,7 @@ class Nodes:
         with a pass boundary instead of a memory fence)."""
         t = self.t
         arrivals = dr.zeros(t.UInt32, self.n - 1)
-        frontier = dr.opaque(t.UInt32, self.n - 1) + dr.arange(t.UInt32, self.n)
+        frontier = self.first_prim + dr.arange(t.UInt32, self.n)
         while True:
             up = dr.gather(t.UInt32, self.parent, frontier)
             old = dr.scatter_inc(arrivals, up)
@@ -109,7 +110,7 @@ def finish(left, right, ids, lo, hi, *, n_triangles: int, max_leaf_size: int, no
     t = plain_types()
     n = len(ids)
     nodes = Nodes(t, left, right, lo, hi, SahCost(node_cost, triangle_cost), max_leaf_size, half_area64, t.Float64)
-    inner = dr.arange(t.UInt32, 2 * n - 1) < dr.opaque(t.UInt32, n - 1)
+    inner = dr.arange(t.UInt32, 2 * n - 1) < nodes.first_prim
     size = dr.select(inner, 0, t.UInt32(1))
     as_leaf = ~inner
     dr.eval(size, as_leaf)

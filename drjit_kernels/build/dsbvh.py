@@ -32,10 +32,10 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import concat as cat, plain_types, upload
+from ..backend import concat as cat, plain_types
 from .bvh import BVH, MAX_DEPTH
-from .device_prims import inverse_extent, scaled_half_area
-from .presplit import nonempty, side_boxes
+from .device_prims import inverse_extent, scaled_half_area, triangle_corners
+from .presplit import component as _component, nonempty, side_boxes
 
 BINS = 32
 """Bins per axis of a node with at least that many references (object and spatial)."""
@@ -85,10 +85,6 @@ class _Boxes:
 
     def eval(self):
         dr.eval(self.lo, self.hi)
-
-
-def _component(v, axis):
-    return dr.select(axis == 0, v.x, dr.select(axis == 1, v.y, v.z))
 
 
 def _bin(t, x, lo, scale, nb):
@@ -192,24 +188,18 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
     ``ids`` with boxes ``lo``, ``hi`` (see module); spatial splits stop at the level that would
     take the references past ``max_duplication`` times the primitives."""
     t = plain_types()
-    m_tri = int(np.shape(faces)[0])
-    v = upload(np.asarray(vertices, np.float32), t.Float) if m_tri else t.Float(0.0)
-    f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32) if m_tri else t.UInt32(0, 0, 0)
-
-    def corners(ref_ids):
-        tri = dr.select(ref_ids < tri_count, ref_ids, 0)
-        return [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri + k)) for k in range(3)]
+    corners = triangle_corners(vertices, faces)
 
     scale = inverse_extent(lo, hi)
     root_lo = t.Array3f(dr.min(lo.x), dr.min(lo.y), dr.min(lo.z))
     root_hi = t.Array3f(dr.max(hi.x), dr.max(hi.y), dr.max(hi.z))
     # Values that differ from scene to scene or level to level enter the kernels as opaque
     # scalars (a Python number would be a literal, and each new one a new kernel to compile).
-    tri_count = dr.opaque(t.UInt32, m_tri)
+    tri_count = dr.opaque(t.UInt32, int(np.shape(faces)[0]))
     min_overlap = dr.opaque(t.Float, float(alpha) * float(scaled_half_area(root_lo, root_hi, scale).numpy()[0]))
     n0 = len(ids)
     level = _Level(ids, t.Array3f(lo), t.Array3f(hi), dr.zeros(t.UInt32, n0), 1)
-    parent, is_right = dr.full(t.UInt32, 0xFFFFFFFF, 1), dr.zeros(t.Bool, 1)
+    parent = is_right = None                    # of the nodes below the root, set per level
     out_ids, out_lo, out_hi = [], [], []
     links = []                                  # (parent inner id, is right, child value) per level
     next_inner, next_ref, depth, shown = 0, 0, 0, 0.0
@@ -236,7 +226,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         dr.eval(inner_id, leaf_slot, value)
         if depth:
             links.append((parent, is_right, value))
-        n_split = int(dr.count(split).numpy()[0]) if m else 0
+        n_split = int(dr.count(split).numpy()[0])
         n_leaf = m - n_split
         ref_leaf = dr.gather(t.Bool, leaf, node)
         done = dr.compress(ref_leaf)
@@ -282,18 +272,18 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         o_cost, o_b, o_llo, o_lhi, o_rlo, o_rhi = _sweep(t, lane_first, lane_nb, ocnt, ocnt, obins,
                                                          dr.full(t.UInt32, 0xFFFFFFFF, 3 * m), scale)
         dr.eval(o_cost, o_b, o_llo, o_lhi, o_rlo, o_rhi)
-        overlap = dr.select(dr.isfinite(o_cost),
-                            scaled_half_area(dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi), scale), 0.0)
-        overlap = dr.select(nonempty(dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi)), overlap, 0.0)
+        i_lo, i_hi = dr.maximum(o_llo, o_rlo), dr.minimum(o_lhi, o_rhi)      # the two sides' overlap
+        overlap = dr.select(dr.isfinite(o_cost) & nonempty(i_lo, i_hi), scaled_half_area(i_lo, i_hi, scale), 0.0)
+        node_lane = 3 * dr.arange(t.UInt32, m)          # each node's first lane (axis 0)
 
         def best_axis(cost):
-            c = [dr.gather(t.Float, cost, 3 * dr.arange(t.UInt32, m) + k) for k in range(3)]
+            c = [dr.gather(t.Float, cost, node_lane + k) for k in range(3)]
             axis = dr.select((c[0] <= c[1]) & (c[0] <= c[2]), 0, dr.select(c[1] <= c[2], 1, 2))
             return t.UInt32(axis), dr.minimum(dr.minimum(c[0], c[1]), c[2])
 
         o_axis, o_best = best_axis(o_cost)
-        o_split = dr.gather(t.UInt32, o_b, 3 * dr.arange(t.UInt32, m) + o_axis)
-        o_overlap = dr.gather(t.Float, overlap, 3 * dr.arange(t.UInt32, m) + o_axis)
+        o_split = dr.gather(t.UInt32, o_b, node_lane + o_axis)
+        o_overlap = dr.gather(t.Float, overlap, node_lane + o_axis)
         dr.eval(o_axis, o_best, o_split, o_overlap)
 
         # Spatial bins over the node's box, where the object split's children overlap.
@@ -325,10 +315,11 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             sp_cost = dr.select(lane_cand, sp_cost, float("inf"))
             dr.eval(sp_cost, sp_b)
             s_axis, s_best = best_axis(sp_cost)
-            s_split = dr.gather(t.UInt32, sp_b, 3 * dr.arange(t.UInt32, m) + s_axis)
+            s_split = dr.gather(t.UInt32, sp_b, node_lane + s_axis)
         # The SAH's choice: spatial where cheaper than the object split and than a leaf.
         spatial = split & (s_best < o_best) & ((cnt > max_leaf_size) | (node_cost * area + triangle_cost * s_best < leafish))
-        kind = t.UInt32(dr.select(spatial, 1, dr.select(dr.isfinite(o_best), 0, 2)))
+        fallback = t.UInt32(dr.select(dr.isfinite(o_best), 0, 2))      # the object split, else halving
+        kind = dr.select(spatial, 1, fallback)
         axis = t.UInt32(dr.select(spatial, s_axis, o_axis))
         plane = dr.select(spatial, s_split, o_split)
         dr.eval(kind, axis, plane)
@@ -376,7 +367,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                 bad, spatial_on = kind == 1, False      # over the reference budget: no more spatial splits
             if not dr.any(bad):
                 break
-            kind = dr.select(bad, t.UInt32(dr.select(dr.isfinite(o_best), 0, 2)), kind)
+            kind = dr.select(bad, fallback, kind)
             axis = dr.select(bad, o_axis, axis)
             plane = dr.select(bad, o_split, plane)
             dr.eval(kind, axis, plane)

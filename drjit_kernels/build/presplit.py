@@ -25,8 +25,8 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import concat as cat, plain_types, upload
-from .device_prims import MORTON_BITS, inverse_extent
+from ..backend import concat as cat, plain_types
+from .device_prims import MORTON_BITS, inverse_extent, triangle_corners
 
 KARRAS_AILA_FRACTION = 0.3
 """The paper's budget: at most 30% more references than triangles."""
@@ -46,7 +46,8 @@ def _largest_axis(e):
     return dr.select((e.x >= e.y) & (e.x >= e.z), 0, dr.select(e.y >= e.z, 1, 2))
 
 
-def _component(v, axis):
+def component(v, axis):
+    """The ``axis`` coordinate (UInt32 0, 1, 2 per lane) of Array3f ``v``."""
     return dr.select(axis == 0, v.x, dr.select(axis == 1, v.y, v.z))
 
 
@@ -54,8 +55,8 @@ def _grid_cut(t, lo, hi, axis, g_lo, g_ext):
     """(position, cell): the coarsest plane of the scene's 2^MORTON_BITS grid strictly inside
     [lo, hi] along ``axis``, and the size of the grid cell whose boundary it is (relative to
     the scene's largest extent); the midpoint and cell 0 where there is none."""
-    a_lo, a_hi = _component(lo, axis), _component(hi, axis)
-    o, ext = _component(g_lo, axis), _component(g_ext, axis)
+    a_lo, a_hi = component(lo, axis), component(hi, axis)
+    o, ext = component(g_lo, axis), component(g_ext, axis)
     cells = float(1 << MORTON_BITS)
     step = dr.select(ext > 0, ext / cells, 1.0)
     q_lo = t.UInt32(dr.clip(dr.floor((a_lo - o) / step), 0.0, cells - 1))
@@ -89,7 +90,7 @@ def side_boxes(t, p, axis, pos, lo, hi):
     inf = float("inf")
     l_lo, l_hi = t.Array3f(inf), t.Array3f(-inf)
     r_lo, r_hi = t.Array3f(inf), t.Array3f(-inf)
-    c = [_component(q, axis) for q in p]
+    c = [component(q, axis) for q in p]
     for k in range(3):
         l_lo, l_hi = _box_union(l_lo, l_hi, p[k], p[k], c[k] <= pos)
         r_lo, r_hi = _box_union(r_lo, r_hi, p[k], p[k], c[k] >= pos)
@@ -123,18 +124,13 @@ def presplit(vertices, faces, ids, lo, hi, fraction: float = KARRAS_AILA_FRACTIO
     n = dr.width(ids)
     if fraction <= 0 or n == 0 or m == 0:
         return ids, lo, hi
-    v = upload(np.asarray(vertices, np.float32), t.Float)
-    f = upload(np.asarray(faces).astype(np.uint32, copy=False), t.UInt32)
+    corners = triangle_corners(vertices, faces)
     is_tri = ids < dr.opaque(t.UInt32, m)       # not a literal: one kernel for every scene
-    tri = dr.select(is_tri, ids, 0)
-
-    def corners(tri_ids):
-        return [dr.gather(t.Array3f, v, dr.gather(t.UInt32, f, 3 * tri_ids + k)) for k in range(3)]
     g_lo = t.Array3f(dr.min(lo.x), dr.min(lo.y), dr.min(lo.z))
     g_ext = t.Array3f(dr.max(hi.x), dr.max(hi.y), dr.max(hi.z)) - g_lo
     dr.make_opaque(g_lo, g_ext)
     scale = inverse_extent(lo, hi)
-    p = corners(tri)
+    p = corners(ids)
     prio = dr.select(is_tri, _priority(t, *p, lo, hi, g_lo, g_ext, scale), 0.0)
     dr.eval(prio)
     total = float(dr.sum(t.Float64(prio)).numpy()[0])
