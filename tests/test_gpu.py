@@ -1,6 +1,7 @@
-"""On a CUDA device: the kernels give the same hits with cuda_ad_rgb as with llvm_ad_rgb, for
-every loop and layout (each variant in its own process, as Mitsuba's variants do not mix).
-Skipped where no CUDA device and cuda_ad_rgb variant are available."""
+"""On a CUDA device: the kernels give float64 brute force's closest hits with cuda_ad_rgb, and the
+same hits as with llvm_ad_rgb where this Mitsuba build has that variant too, for every loop and
+layout (each variant in its own process, as Mitsuba's variants do not mix). Skipped where no CUDA
+device and cuda_ad_rgb variant are available."""
 
 from __future__ import annotations
 
@@ -33,28 +34,40 @@ TRACE = textwrap.dedent("""
                  "baseline:triangle_test=watertight"):
         cfg = parse_config_spec(spec)
         h = dk.trace(dk.pack(bvh, layout=cfg.layout), dk.Rays.from_numpy(o, d), cfg).numpy()
-        out[spec] = h["tri"]
+        out[spec + "/hit"], out[spec + "/tri"], out[spec + "/t"] = h["hit"], h["tri"], h["t"]
     np.savez(sys.argv[2], **out)
 """)
 
 
-def _cuda_available() -> bool:
-    probe = "import mitsuba as mi; mi.set_variant('cuda_ad_rgb'); import drjit as dr; dr.eval(mi.Float(1) + 1)"
+def _available(variant: str) -> bool:
+    probe = f"import mitsuba as mi; mi.set_variant('{variant}'); import drjit as dr; dr.eval(mi.Float(1) + 1)"
     r = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=300)
     return r.returncode == 0
 
 
 @pytest.mark.gpu
-def test_cuda_hits_equal_llvm_hits(tmp_path):
-    if not _cuda_available():
+def test_cuda_hits_equal_brute_force_and_llvm_hits(tmp_path):
+    if not _available("cuda_ad_rgb"):
         pytest.skip("no CUDA device with Mitsuba's cuda_ad_rgb variant here (run on a GPU machine)")
-    env_path = f"{REPO / 'src'}:{REPO}:{REPO / 'tests'}"
+    from checks import rays, soup
+    from oracle import unexplained_mismatches
+    env_path = os.pathsep.join(p for p in (str(REPO / "src"), str(REPO), str(REPO / "tests"),
+                                           os.environ.get("PYTHONPATH", "")) if p)
+    variants = ["cuda_ad_rgb"] + (["llvm_ad_rgb"] if _available("llvm_ad_rgb") else [])
     results = {}
-    for variant in ("llvm_ad_rgb", "cuda_ad_rgb"):
+    for variant in variants:
         out = tmp_path / f"{variant}.npz"
         subprocess.run([sys.executable, "-c", TRACE, variant, str(out)], check=True, timeout=900,
                        env={**os.environ, "PYTHONPATH": env_path})
         results[variant] = np.load(out)
-    for spec in results["llvm_ad_rgb"].files:
-        a, b = results["llvm_ad_rgb"][spec], results["cuda_ad_rgb"][spec]
-        assert np.mean(a == b) >= 0.9999, (spec, np.mean(a == b))
+    v, f = soup(3, m=2000)
+    o, d = rays(3, 20000, v)
+    cuda = results["cuda_ad_rgb"]
+    specs = sorted({k.rsplit("/", 1)[0] for k in cuda.files})
+    for spec in specs:
+        bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, cuda[spec + "/hit"], cuda[spec + "/tri"],
+                                     cuda[spec + "/t"])
+        assert len(bad) == 0, (spec, bad[:10])
+        if "llvm_ad_rgb" in results:
+            a, b = results["llvm_ad_rgb"][spec + "/tri"], cuda[spec + "/tri"]
+            assert np.mean(a == b) >= 0.9999, (spec, np.mean(a == b))

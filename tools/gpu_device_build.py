@@ -119,13 +119,14 @@ def main(argv=None) -> int:
     ap.add_argument("--host-builders-up-to", type=int, default=3_000_000,
                     help="run the numpy builders only on scenes up to this many triangles")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-checks", action="store_true", help="time only (the checks ran in an earlier call)")
     args = ap.parse_args(argv)
     from travlab import plugin
     from travlab.drjit_kernels.device import device_name
     plugin.use_variant(args.variant)
     echo = lambda s: print(s, flush=True)
     doc = {"about": __doc__.split("\n\n")[0], "variant": args.variant, "device": device_name(args.variant)}
-    doc["checks"] = checks(echo)
+    doc["checks"] = {} if args.no_checks else checks(echo)
     builders = [b for b in args.builders.split(",") if b]
     doc["timings"] = []
     for name in args.scenes:
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
         Path(args.out).write_text(json.dumps(doc, indent=1, default=str))
     Path(args.out).write_text(json.dumps(doc, indent=1, default=str))
     c = doc["checks"]
-    ok = all(c[b]["tree_valid"] is True and c[b]["unexplained_mismatches"] == 0 for b in DEVICE_BUILDERS)
+    ok = args.no_checks or all(c[b]["tree_valid"] is True and c[b]["unexplained_mismatches"] == 0 for b in DEVICE_BUILDERS)
     return 0 if ok else 1
 
 

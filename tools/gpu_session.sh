@@ -11,7 +11,7 @@
 set -uo pipefail
 wheels=${1:?wheels folder}; scenes=${2:?scenes folder}; old=${3:?old source tree}; out=${4:?output folder}
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheels"/*.whl
-export PYTHONPATH=/tmp/site:$(realpath "$wheels")/site_extra:$PWD/src:$PWD TRAVLAB_SCENES=$scenes TRAVLAB_CACHE=/tmp/travlab-cache
+export PYTHONPATH=/tmp/site:$(realpath "$wheels")/site_extra:$PWD/src:$PWD TRAVLAB_SCENES=$(realpath "$scenes") TRAVLAB_CACHE=/tmp/travlab-cache
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu.txt"
 tl=(python3 -c "import sys; from travlab.plugin.cli import main; sys.exit(main())")   # an array: timeout runs it
