@@ -24,7 +24,7 @@ import numpy as np
 
 from ..backend import backend, upload
 from ..build.bvh import BVH
-from ..build.frame import woop_error_ratio
+from ..build.frame import level_woop_ratio
 from .fetch import FetchSources
 from ..memory import bvh2_bytes, check_pack_memory
 from .instances import INSTANCE_EXIT, instance_records, levels, two_level_depth
@@ -151,7 +151,7 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
         roots.append(4 * node_rows)
         parts.append((nodes, tris, verts, tri_index))
         node_rows, slot_rows = node_rows + len(nodes), slot_rows + len(tris)
-        ratios.append(woop_error_ratio(v, f))
+        ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
     nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))

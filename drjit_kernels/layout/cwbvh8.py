@@ -35,7 +35,7 @@ import numpy as np
 from ..backend import backend, upload
 from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
-from ..build.frame import woop_error_ratio
+from ..build.frame import level_woop_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
 from .instances import instance_records, levels, two_level_depth
@@ -114,10 +114,16 @@ def assign_slots(wide: WideBVH) -> np.ndarray:
         perm[rows[ok], s[ok]] = c[ok]
         child_free[rows[ok], c[ok]] = False
         slot_free[rows[ok], s[ok]] = False
-    # Empty children fill the free slots (their order does not matter).
-    for w in np.flatnonzero((perm < 0).any(axis=1)):
-        empty = [c for c in range(WIDTH) if c not in set(perm[w])]
-        perm[w, perm[w] < 0] = empty
+    # Empty children fill the free slots, in ascending order both.
+    used = np.zeros((W, WIDTH), bool)
+    placed = perm >= 0
+    used[np.nonzero(placed)[0], perm[placed]] = True
+    unused = np.argsort(used, axis=1, kind="stable")
+    free = np.argsort(placed, axis=1, kind="stable")
+    n_free = (~placed).sum(axis=1)
+    for k in range(WIDTH):
+        r = np.flatnonzero(n_free > k)
+        perm[r, free[r, k]] = unused[r, k]
     return perm
 
 
@@ -258,7 +264,7 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
         roots.append(n_nodes)
         parts.append((nodes, tris[:3 * T], verts[:3 * T], tri_index[:T]))
         n_nodes, n_tris = n_nodes + len(nodes), n_tris + T
-        ratios.append(woop_error_ratio(v, f))
+        ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
     nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))

@@ -14,6 +14,14 @@ import numpy as np
 TERMINATOR_BITS = 0x80000000
 
 
+def _cross(a, b):
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
     """(woop, verts): the (M, 3, 4) float32 Woop rows of M triangles, computed in float64,
     and their raw vertex records (v0, v1, v2 as xyz, w = 0).
@@ -24,28 +32,31 @@ def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
     watertight) never hit it either, where rounding would otherwise give a sliver. -0.0 is
     stored as +0.0 so that it cannot be mistaken for the leaf terminator.
     """
-    v0, v1, v2 = (np.asarray(a, np.float64) for a in (v0, v1, v2))
-    e0, e1 = v0 - v2, v1 - v2
-    n = np.cross(e0, e1)
-    m = np.stack([e0, e1, n], axis=-1)               # columns e0, e1, n
-    det = np.linalg.det(m)
-    scale = np.linalg.norm(e0, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(n, axis=1)
+    p0, p1, p2 = (np.asarray(a, np.float64).T.copy() for a in (v0, v1, v2))    # (3, M): a row per axis
+    e0, e1 = p0 - p2, p1 - p2
+    n = _cross(e0, e1)
+    # The inverse of the matrix with columns e0, e1, n by its adjugate: rows e1 x n, n x e0,
+    # e0 x e1 = n over det = n . n (an LU inverse's values to float64 rounding).
+    det = _dot(n, n)
+    scale = np.sqrt(_dot(e0, e0) * _dot(e1, e1) * det)
     ok = np.isfinite(det) & (np.abs(det) > 1e-12 * scale) & (scale > 0)
-    minv = np.zeros_like(m)
-    minv[ok] = np.linalg.inv(m[ok])
-    w = -np.einsum("mij,mj->mi", minv, v2)           # translation column of the inverse
-    rows = np.empty((len(v0), 3, 4), np.float64)
-    rows[:, 0, :3], rows[:, 0, 3] = minv[:, 2], -w[:, 2]
-    rows[:, 1, :3], rows[:, 1, 3] = minv[:, 0], w[:, 0]
-    rows[:, 2, :3], rows[:, 2, 3] = minv[:, 1], w[:, 1]
-    ok &= (np.abs(rows) <= np.finfo(np.float32).max).all(axis=(1, 2))
-    rows[~ok] = 0.0
-    rows[~ok, 0, 3] = 1.0
-    woop = rows.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = np.where(ok, 1.0 / det, 0.0)
+    inv = [_cross(e1, n) * inv_det, _cross(n, e0) * inv_det, n * inv_det]
+    inv = [np.where(ok, r, 0.0) for r in inv]
+    w = [-_dot(r, p2) for r in inv]                  # translation column of the inverse
+    big = np.finfo(np.float32).max
+    for r, t in zip(inv, w):
+        ok &= (np.abs(r) <= big).all(axis=0) & (np.abs(t) <= big)
+    woop = np.empty((len(ok), 3, 4), np.float32)
+    for k, (r, t) in enumerate(((inv[2], -w[2]), (inv[0], w[0]), (inv[1], w[1]))):
+        woop[:, k, :3], woop[:, k, 3] = r.T, t
+    woop[~ok] = 0.0
+    woop[~ok, 0, 3] = 1.0
     woop[..., 0] += np.float32(0.0)                  # -0.0 -> +0.0
-    verts = np.zeros((len(v0), 3, 4), np.float32)
+    verts = np.zeros((len(ok), 3, 4), np.float32)
     for k, v in enumerate((v0, v1, v2)):
-        verts[:, k, :3] = v.astype(np.float32) + np.float32(0.0)
+        verts[:, k, :3] = np.asarray(v, np.float32) + np.float32(0.0)
     verts[~ok, :, :3] = np.nan
     return woop, verts
 
@@ -73,12 +84,15 @@ def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0
     ``analytic_offset + k`` of the scene's, an instance's its index."""
     prims = np.asarray(prims, np.int64)
     m = int(np.shape(faces)[0])
+    v = np.asarray(vertices, np.float32)
+    if not len(prims) or prims.max() < m:
+        f = np.asarray(faces, np.int64)[prims]
+        return triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     n_analytic = len(analytic) if analytic is not None else 0
     woop = np.zeros((len(prims), 3, 4), np.float32)
     verts = np.zeros((len(prims), 3, 4), np.float32)
     tri = prims < m
     f = np.asarray(faces, np.int64)[prims[tri]]
-    v = np.asarray(vertices, np.float32)
     woop[tri], verts[tri] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
     if (~tri).any():
         k = prims[~tri] - m
