@@ -204,18 +204,24 @@ VARIANTS = [
     ("cwbvh8 prim0.3", WIDE, None, None, {"prim_cost": 0.3}),
     ("bvh2 auto sbvh", AUTO2, None, {"builder": "sbvh"}, None),
     ("cwbvh8 sbvh", WIDE, None, {"builder": "sbvh"}, None),
+    # the 2009 paper's per-ray vs packet question in the generated code (issue 14)
+    ("bvh2 baseline", "baseline", None, None, None),
+    ("bvh2 packet=4", "baseline:packet=4", None, None, None),
+    ("bvh2 packet=8", "baseline:packet=8", None, None, None),
+    ("cwbvh8 packet=4", WIDE + ":packet=4", None, None, None),
 ]
 
 
 def kernel_ir(inter, rays) -> str:
-    """The generated code (PTX on CUDA, LLVM IR on LLVM) of ``inter``'s any-hit kernel."""
+    """The generated code (PTX on CUDA, LLVM IR on LLVM) of ``inter``'s any-hit traversal kernel:
+    the largest of the launch's kernels."""
     p = inter.prepare(rays)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
         dr.kernel_history()
         inter.launch(p, True)
         h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    ir = h[-1]["ir"]
-    return ir.getvalue() if hasattr(ir, "getvalue") else str(ir)
+    text = [k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else str(k["ir"]) for k in h]
+    return max(text, key=len)                        # the traversal, not a copy launched after it
 
 
 def ptx_report(ptx_path: Path) -> dict:

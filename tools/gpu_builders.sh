@@ -3,10 +3,11 @@
 # own time limit so that what finished comes back if a later step does not: (1) the kernels'
 # CUDA-vs-LLVM check, (2) the device builders timed on lego, crytek_sponza and hall:2M
 # (tools/gpu_device_build.py), (3) hall:20M end to end (generation first, untimed; then the
-# bench's wall time) with OptiX beside, both layouts, (4) hall:2M per builder and layout.
+# bench's wall time) with OptiX beside, both layouts, (4) the per-ray and packet kernels' generated
+# code, (5) hall:2M per builder and layout.
 #   tools/gpu_builders.sh WHEELS_DIR SCENES_DIR OUT_DIR
 # PLY files may travel xz-compressed (name.ply.xz) to fit the carry limit; they are unpacked
-# first. Step limits in seconds: T_TEST, T_BUILD, T_GEN, T_20M, T_2M (0 skips the step);
+# first. Step limits in seconds: T_TEST, T_BUILD, T_GEN, T_20M, T_SASS, T_2M (0 skips the step);
 # BUILD_SCENES and BUILD_ARGS pass scenes and options to gpu_device_build.py.
 set -uo pipefail
 wheels=${1:?wheels folder}; scenes=${2:?scenes folder}; out=${3:?output folder}
@@ -32,6 +33,9 @@ step ${T_20M:-150} "${tl[@]}" bench hall:20M --variant cuda_ad_rgb --builder plo
     --configs auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/bench_hall20M.json" 2>&1 \
     | while IFS= read -r line; do printf '%(%T)T %s\n' -1 "$line"; done | tee "$out/hall20M_log.txt" | tail -12
 echo "hall:20M bench wall seconds (scene generated beforehand): $(( $(date +%s) - start ))" | tee "$out/hall20M_wall.txt"
+# the generated code of per-ray and packet kernels: registers, spills, SASS instructions (issue 14)
+step ${T_SASS:-90} python3 tools/cwbvh8_variants.py sibenik --variant cuda_ad_rgb --res 512x384 --spp2 4 --rounds 1 \
+    --only "bvh2 baseline,bvh2 packet=4,bvh2 packet=8,cwbvh8,cwbvh8 packet=4" --out "$out/packet_code" 2>&1 | tail -6
 step ${T_2M:-150} "${tl[@]}" bench hall:2M --variant cuda_ad_rgb --builder sah,lbvh,ploc,ploc+treelet,dsbvh \
     --configs auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/bench_hall2M.json" 2>&1 | tail -12
 ls -la "$out"
