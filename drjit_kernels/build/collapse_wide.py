@@ -259,24 +259,31 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
                 rows, n = _dedup_rows(np.concatenate([small_refs[l[both]], small_refs[r[both]]], axis=1), max_leaf)
                 fits = n <= max_leaf
                 small_refs[nodes[both][fits]], tris[nodes[both][fits]] = rows[fits], n[fits]
+            # The level's rows are made whole and scattered once each.
             cl, cr = cost[l], cost[r]
+            d = np.zeros((nodes.size, width + 1))
+            sp = np.zeros((nodes.size, width + 1), np.int8)
             for j in range(2, width + 1):
                 candidates = cl[:, 1:j] + cr[:, j - 1:0:-1]
                 k = np.argmin(candidates, axis=1)
-                split[nodes, j] = k + 1
-                dist[nodes, j] = candidates[np.arange(nodes.size), k]
-            a = area[nodes]
-            c_leaf = np.where(tris[nodes] <= max_leaf, sah.leaf(a, tris[nodes]), np.inf)
-            c_internal = sah.inner(a, dist[nodes, width])
+                sp[:, j] = k + 1
+                d[:, j] = np.take_along_axis(candidates, k[:, None], axis=1)[:, 0]
+            split[nodes], dist[nodes] = sp, d
+            a, tn = area[nodes], tris[nodes]
+            c_leaf = np.where(tn <= max_leaf, sah.leaf(a, tn), np.inf)
+            c_internal = sah.inner(a, d[:, width])
             as_leaf[nodes] = c_leaf <= c_internal
             c = np.minimum(c_leaf, c_internal)
-            cost[nodes, 1] = c
+            c_row = np.zeros((nodes.size, width + 1))
+            r_row = np.ones((nodes.size, width + 1), np.int8)
+            c_row[:, 1] = c
             used = np.ones(nodes.size, np.int8)
             for i in range(2, width + 1):
-                more = dist[nodes, i] < c
-                c = np.where(more, dist[nodes, i], c)
+                more = d[:, i] < c
+                c = np.where(more, d[:, i], c)
                 used = np.where(more, np.int8(i), used)
-                cost[nodes, i], roots[nodes, i] = c, used
+                c_row[:, i], r_row[:, i] = c, used
+            cost[nodes], roots[nodes] = c_row, r_row
         done += level.size
         if progress is not None:
             progress(done, total)

@@ -68,19 +68,21 @@ def woop_error_ratio(vertices, faces) -> float:
     f = np.asarray(faces, np.int64).reshape(-1, 3)
     if not len(f):
         return 0.0
-    t = v[f]
-    good = np.isfinite(t).all(axis=(1, 2))
-    t = t[good]
-    if not len(t):
+    heights, radius = [], 0.0
+    for i in range(0, len(f), 1 << 16):              # chunks whose temporaries stay in cache
+        t = v[f[i:i + (1 << 16)]]
+        t = t[np.isfinite(t).all(axis=(1, 2))]
+        if not len(t):
+            continue
+        area2 = np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+        longest = np.max(np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2), axis=1)
+        keep = area2 > 0
+        heights.append(area2[keep] / longest[keep])
+        radius = max(radius, float(np.abs(t).max()))
+    h = np.concatenate(heights) if heights else np.zeros(0)
+    if not len(h):
         return 0.0
-    area2 = np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    longest = np.max(np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2), axis=1)
-    keep = area2 > 0
-    if not keep.any():
-        return 0.0
-    h = np.median(area2[keep] / longest[keep])
-    radius = float(np.abs(t).max())
-    return precision.ERR * precision.EPS32 * radius / h
+    return precision.ERR * precision.EPS32 * radius / np.median(h)
 
 
 def level_woop_ratio(tree, vertices, faces) -> float:

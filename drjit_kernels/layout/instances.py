@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..build.frame import to_frame
+from ..build.frame import level_woop_ratio, to_frame
 
 #: the stack entry that ends an instance's traversal (the ray goes back to the top level);
 #: positive and never a node address (addresses stay below it) nor the entrypoint sentinel.
@@ -22,6 +22,12 @@ def levels(bvh, vertices, faces):
         for group, blas in zip(bvh.instances.groups, bvh.blas):
             out.append((blas, to_frame(group.vertices, blas.origin), group.faces, shift(group.analytic, blas)))
     return out
+
+
+def woop_ratio(bvh) -> float:
+    """The Woop error ratio of ``bvh``'s worst level (build/frame.py): what a packed accel of it
+    holds as ``woop_ratio``, without packing one."""
+    return max(level_woop_ratio(tree, v, f) for tree, v, f, _ in levels(bvh, bvh.vertices, bvh.faces))
 
 
 def two_level_depth(depths, entering: int) -> int:
