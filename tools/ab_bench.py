@@ -2,7 +2,7 @@
 each, alternating A B A B so that drift on a shared machine hits both alike, and one result
 file with every run's MRays/s, Mitsuba's from the same run, and the new/old ratio per row.
 
-    git archive OLD drjit_kernels plugin scenes | tar -x -C /tmp/old
+    git archive OLD drjit_kernels plugin scenes src pyproject.toml | tar -x -C /tmp/old
     python tools/ab_bench.py --trees /tmp/old . --labels old,new --rounds 2 \\
         --out results/llvm/ab.json -- sibenik crytek_sponza --res 512x384 --spp2 8 --configs baseline,auto
 
@@ -23,6 +23,16 @@ import tempfile
 from pathlib import Path
 
 
+#: run in a tree's process after its imports: stop unless the kernels came from that tree (a
+#: tree with ``src/travlab`` but without ``pyproject.toml`` resolves its packages through an
+#: installed travlab instead, and would time that one).
+OWN_CODE = ("import drjit_kernels, pathlib; "
+            "_f = pathlib.Path(drjit_kernels.__file__).resolve(); "
+            "_t = pathlib.Path({tree!r}); "
+            "sys.exit(f'{{_t}}: its drjit_kernels came from {{_f}}, not from the tree (a git archive of a '"
+            "'commit with src/travlab needs src and pyproject.toml too)') if _t not in _f.parents else None")
+
+
 def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
@@ -32,7 +42,8 @@ def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
         # the old entry point, which trees from before the travlab namespace have too (later
         # ones load their own travlab from it: tree/src comes before an editable install's)
         boot = ("import sys, warnings; warnings.simplefilter('ignore', DeprecationWarning); "
-                "from plugin.cli import main; sys.exit(main())")
+                "from plugin.cli import main; " + OWN_CODE.format(tree=str(tree.resolve())) +
+                "; sys.exit(main())")
         cmd = [sys.executable, "-c", boot,
                "bench", *bench_args, "--json", str(out)]
         subprocess.run(cmd, env=env, check=True, cwd=tmp)
