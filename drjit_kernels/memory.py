@@ -41,7 +41,11 @@ import re
 
 BUILD_BYTES_PER_TRIANGLE = {"sah": 900, "sweep": 550, "sbvh": 1500}
 DEVICE_BUILD_BYTES_PER_TRIANGLE = {"lbvh": (150, 350), "ploc": (150, 450), "dsbvh": (300, 2200)}   # (host, device)
-PACK_HOST_BYTES_PER_REFERENCE = 1000
+#: the packs' host peak (tools/memory_coefficients.py, tracemalloc, a 1M-triangle soup): bvh2's
+#: pack_arrays 425 B, cwbvh8's collapse and pack_arrays 456 (binned SAH) to 479 (PLOC) per reference.
+PACK_HOST_BYTES_PER_REFERENCE = 550
+#: layout/woop.triangle_records' workers: up to 8 chunks in flight, 24 MiB of temporaries each.
+PACK_CHUNK_BYTES = 8 * (24 << 20)
 FIXED_BYTES = 64 << 20
 TRACE_BYTES_PER_RAY = 128
 TRACE_STATS_BYTES_PER_RAY = 32
@@ -259,7 +263,7 @@ def bvh2_bytes(bvh):
     slots = int(3 * refs + np.count_nonzero(leaves) + 1)
     inner = max(int(np.count_nonzero(~leaves)), 1)
     device = 64 * inner + (16 + 16 + 4) * slots
-    return FIXED_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
+    return FIXED_BYTES + PACK_CHUNK_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
 
 
 def cwbvh8_bytes(bvh):
@@ -269,7 +273,7 @@ def cwbvh8_bytes(bvh):
     collapse's tables (about as much as bvh2's pack) besides."""
     refs = int(bvh.prim_index.shape[0])
     device = 80 * max(bvh.n_nodes // 2, 1) + (48 + 48 + 4) * max(refs, 1)
-    return FIXED_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
+    return FIXED_BYTES + PACK_CHUNK_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
 
 
 def check_pack_memory(host_bytes: int, device_bytes: int, what: str, backend: str | None = None):

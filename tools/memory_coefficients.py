@@ -5,7 +5,8 @@ coefficients of drjit_kernels/memory.py.
 
 For each mesh and builder: the tracemalloc peak of the build (numpy reports its
 allocations to tracemalloc) in bytes per input triangle, and the peak of
-``pack_arrays`` in bytes per triangle reference. Prints one line per run.
+bvh2's ``pack_arrays`` and of cwbvh8's collapse and ``pack_arrays`` in bytes per triangle
+reference. Prints one line per run.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from travlab.drjit_kernels.build import BUILDERS  # noqa: E402
+from travlab.drjit_kernels.build.collapse_wide import collapse_to_wide  # noqa: E402
+from travlab.drjit_kernels.layout import cwbvh8  # noqa: E402
 from travlab.drjit_kernels.layout.bvh2 import pack_arrays  # noqa: E402
 
 
@@ -64,9 +67,12 @@ def main():
             bvh, top, seconds = peak(BUILDERS[builder], v, f)
             refs = len(bvh.prim_index)
             _, ptop, _ = peak(pack_arrays, bvh, v, f)
+            wide = lambda: cwbvh8.pack_arrays(collapse_to_wide(bvh, width=cwbvh8.WIDTH, max_leaf=cwbvh8.MAX_LEAF,
+                                                               vertices=v, faces=f), v, f)
+            _, wtop, _ = peak(wide)
             print(f"{name:14s} {builder:6s} triangles {n:9d} build {top / n:7.1f} B/triangle "
                   f"({top / 2**20:8.1f} MiB, {seconds:6.1f} s) references {refs / n:5.2f}/triangle "
-                  f"pack {ptop / max(refs, 1):6.1f} B/reference", flush=True)
+                  f"pack bvh2 {ptop / max(refs, 1):6.1f}, cwbvh8 {wtop / max(refs, 1):6.1f} B/reference", flush=True)
 
 
 if __name__ == "__main__":
