@@ -214,8 +214,10 @@ def _levels(left: np.ndarray, right: np.ndarray) -> list:
 def _dedup_rows(rows: np.ndarray, max_leaf: int):
     """Rows of ids padded with _PAD -> (distinct ids first, padded to max_leaf columns; their number)."""
     rows = np.sort(rows, axis=1)
-    rows[:, 1:][rows[:, 1:] == rows[:, :-1]] = _PAD
-    rows = np.sort(rows, axis=1)
+    dup = (rows[:, 1:] == rows[:, :-1]) & (rows[:, 1:] != _PAD)
+    if dup.any():                       # only SBVH trees repeat a triangle under one node
+        rows[:, 1:][dup] = _PAD
+        rows = np.sort(rows, axis=1)
     n = (rows != _PAD).sum(axis=1)
     out = np.full((rows.shape[0], max_leaf), _PAD, np.int64)
     k = min(max_leaf, rows.shape[1])
@@ -303,7 +305,7 @@ def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total
     n_nodes = left.shape[0]
     asked = np.zeros(n_nodes, np.int64)
     parent = np.zeros(n_nodes, np.int64)
-    wide_bin, wide_depth = [np.zeros(1, np.int64)], np.zeros(1, np.int64)
+    wide_bin, wide_depth, n_wide = [np.zeros(1, np.int64)], np.zeros(n_nodes + 1, np.int64), 1
     slot_parent, slot_kind, slot_bin, slot_child = [], [], [], []
 
     def ask(nodes, k, i, wide):
@@ -321,20 +323,21 @@ def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total
         used = roots[nodes, asked[nodes]].astype(np.int64)
         one = used == 1
         leaf, inner, many = nodes[one & as_leaf[nodes]], nodes[one & ~as_leaf[nodes]], nodes[~one]
-        new = wide_depth.size + np.arange(inner.size)
+        new = n_wide + np.arange(inner.size)
         slot_parent += [parent[leaf], parent[inner]]
         slot_kind += [np.full(leaf.size, LEAF, np.int8), np.full(inner.size, INNER, np.int8)]
         slot_bin += [leaf, inner]
         slot_child += [np.full(leaf.size, -1, np.int64), new]
         wide_bin.append(inner)
-        wide_depth = np.concatenate([wide_depth, wide_depth[parent[inner]] + 1])
+        wide_depth[new] = wide_depth[parent[inner]] + 1
+        n_wide += inner.size
         ask(inner, split[inner, width].astype(np.int64), width, new)
         ask(many, split[many, used[~one]].astype(np.int64), used[~one], parent[many])
         done += level.size
         if progress is not None:
             progress(done, total)
 
-    n_wide = wide_depth.size
+    wide_depth = wide_depth[:n_wide]
     wide_bin = np.concatenate(wide_bin)
     sp, sk, sb, sc = (np.concatenate(x) for x in (slot_parent, slot_kind, slot_bin, slot_child))
     order = np.argsort(sp, kind="stable")
