@@ -69,9 +69,24 @@ def aligned(a: np.ndarray, alignment: int = 64) -> np.ndarray:
     return out
 
 
-def upload(a: np.ndarray, dtype):
-    """A flat numpy array as a Dr.Jit array of ``dtype`` (Float/UInt32/...), 64-byte aligned."""
-    flat = aligned(np.ascontiguousarray(a).reshape(-1))
+def aligned_zeros(shape, dtype, alignment: int = 64) -> np.ndarray:
+    """Zeros whose data starts on an ``alignment``-byte boundary: a buffer that
+    ``upload(..., fresh=True)`` hands to Dr.Jit without a copy."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.zeros(nbytes + alignment, dtype=np.uint8)
+    offset = (-raw.ctypes.data) % alignment
+    return raw[offset:offset + nbytes].view(dtype).reshape(shape)
+
+
+def upload(a: np.ndarray, dtype, fresh: bool = False):
+    """A flat numpy array as a Dr.Jit array of ``dtype`` (Float/UInt32/...), 64-byte aligned.
+
+    ``fresh``: nothing writes ``a`` afterwards, so an aligned contiguous ``a`` goes to Dr.Jit
+    as it is (on LLVM Dr.Jit then uses its memory in place) instead of as an aligned copy."""
+    flat = np.ascontiguousarray(a).reshape(-1)
+    if not (fresh and flat.ctypes.data % 64 == 0):
+        flat = aligned(flat)
     out = dtype(flat)
     dr.eval(out)
     return out

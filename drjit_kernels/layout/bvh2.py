@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import backend, upload
+from ..backend import aligned_zeros, backend, upload
 from ..build.bvh import BVH
 from ..build.frame import level_woop_ratio
 from .fetch import FetchSources
@@ -85,11 +85,13 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None
     rank = np.full(bvh.n_nodes, -1, np.int64)
     rank[node_ids] = np.arange(len(node_ids))
 
-    tris = np.zeros((n_slots + 1, 4), np.float32)    # the extra last slot: the empty leaf
-    tri_index = np.full(n_slots + 1, 0xFFFFFFFF, np.uint32)
+    tris = aligned_zeros((n_slots + 1, 4), np.float32)    # the extra last slot: the empty leaf
+    tri_index = aligned_zeros(n_slots + 1, np.uint32)
+    tri_index[:] = 0xFFFFFFFF
     ends = np.concatenate([slot_start[leaf] + 3 * bvh.count[leaf], [n_slots]])
     tris.view(np.uint32)[ends, 0] = TERMINATOR_BITS
-    verts = tris.copy()
+    verts = aligned_zeros(tris.shape, np.float32)
+    verts[...] = tris
 
     # Triangle records, leaf by leaf, in prim_index order.
     leaves = np.flatnonzero(leaf & (bvh.count > 0))
@@ -118,7 +120,7 @@ def pack_arrays(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, analytic=None
 
     lo0, hi0 = box(child0)
     lo1, hi1 = box(child1)
-    nodes = np.zeros((len(node_ids), 16), np.float32)
+    nodes = aligned_zeros((len(node_ids), 16), np.float32)
     nodes[:, 0:4] = np.stack([lo0[:, 0], hi0[:, 0], lo0[:, 1], hi0[:, 1]], axis=1)
     nodes[:, 4:8] = np.stack([lo1[:, 0], hi1[:, 0], lo1[:, 1], hi1[:, 1]], axis=1)
     nodes[:, 8:12] = np.stack([lo0[:, 2], hi0[:, 2], lo1[:, 2], hi1[:, 2]], axis=1)
@@ -154,13 +156,14 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
         ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
-    nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    nodes, tris, verts, tri_index = (parts[0] if len(parts) == 1 else
+                                     [np.concatenate([p[k] for p in parts]) for k in range(4)])
     if 4 * node_rows >= INSTANCE_EXIT:
         raise ValueError(f"{node_rows:,} nodes do not fit the bvh2 addresses (below {INSTANCE_EXIT // 4:,})")
     t = backend()
     inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
-    return Bvh2(nodes=upload(nodes, t.Float), tris=upload(tris, t.Float), verts=upload(verts, t.Float),
-                tri_index=upload(tri_index, t.UInt32), n_nodes=len(nodes), n_slots=len(tris),
+    return Bvh2(nodes=upload(nodes, t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
+                verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True), n_nodes=len(nodes), n_slots=len(tris),
                 n_triangles=int(bvh.n_triangles), depth=depth, stack_size=stack_size,
                 backend=t.name, bvh=bvh, origin=tuple(bvh.origin), woop_ratio=max(ratios),
                 prims=upload(np.concatenate(records), t.Float) if records else None,

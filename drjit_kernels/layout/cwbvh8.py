@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import backend, upload
+from ..backend import aligned_zeros, backend, upload
 from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from ..build.frame import level_woop_ratio
@@ -205,7 +205,7 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic
     imask = (inner.astype(np.uint32) << slot.astype(np.uint32)).sum(axis=1).astype(np.uint32)
     p, e, qlo, qhi = quantise(wide.lo[order], clo, chi, kind > 0)
 
-    words = np.zeros((W, NODE_WORDS), np.uint32)
+    words = aligned_zeros((W, NODE_WORDS), np.uint32)
     words[:, 0:3] = p.view(np.uint32)
     words[:, 3] = e[:, 0] | (e[:, 1].astype(np.uint32) << 8) | (e[:, 2].astype(np.uint32) << 16) | (imask << 24)
     words[:, 4] = child_base
@@ -223,11 +223,11 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic
     ref = np.repeat(lfirst[leaf_w, leaf_s].astype(np.int64), cnt) + rank
     dest = np.repeat(tri_base[leaf_w] + offset[leaf_w, leaf_s], cnt) + rank
     T = int(refs.sum())
-    tri_index = np.zeros(max(T, 1), np.uint32)
+    tri_index = aligned_zeros(max(T, 1), np.uint32)
     tri_index[dest] = wide.leaf_prims[ref]
     prim = tri_index[:T].astype(np.int64)
-    tris = np.zeros((max(T, 1), 3, 4), np.float32)
-    verts = np.zeros((max(T, 1), 3, 4), np.float32)
+    tris = aligned_zeros((max(T, 1), 3, 4), np.float32)
+    verts = aligned_zeros((max(T, 1), 3, 4), np.float32)
     if T:
         tris[:T], verts[:T] = primitive_records(vertices, faces, analytic, prim, analytic_offset)
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
@@ -267,13 +267,14 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
         ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
-    nodes, tris, verts, tri_index = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    nodes, tris, verts, tri_index = (parts[0] if len(parts) == 1 else
+                                     [np.concatenate([p[k] for p in parts]) for k in range(4)])
     if not len(tri_index):
         tris, verts, tri_index = np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros(1, np.uint32)
     t = backend()
     inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
-    return Cwbvh8(nodes=upload(nodes.reshape(-1), t.Float), tris=upload(tris.reshape(-1), t.Float),
-                  verts=upload(verts.reshape(-1), t.Float), tri_index=upload(tri_index, t.UInt32),
+    return Cwbvh8(nodes=upload(nodes, t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
+                  verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
                   depth=depth, stack_size=stack_size, backend=t.name, bvh=bvh, wide=wides[0],
                   origin=tuple(bvh.origin), woop_ratio=max(ratios),
