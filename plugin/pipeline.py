@@ -31,37 +31,29 @@ MAX_CACHED_SCENES = 4
 
 @dataclass
 class PreparedScene:
-    """A scene's triangles, their geometric normals, its box, BVH and packed layouts."""
+    """A scene's triangles, its box, BVH and packed layouts."""
     scene: object
     soup: object
     box: tuple                              # (lo, hi) float64 of the finite vertices
     bvh: object = None
     build_seconds: float = 0.0              # the build's own time (also for a cached tree)
     accels: dict = field(default_factory=dict)
-    _normals: np.ndarray = None
-    _unit_normals: np.ndarray = None
 
     @property
     def diagonal(self) -> float:
         return float(np.linalg.norm(self.box[1] - self.box[0]))
 
-    @property
-    def normals(self) -> np.ndarray:
-        """(M, 3) float64 geometric normals, (v1 - v0) x (v2 - v0), not normalised."""
-        if self._normals is None:
-            v = self.soup.vertices.astype(np.float64)
-            f = self.soup.faces.astype(np.int64)
-            self._normals = (np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-                             if len(f) else np.zeros((0, 3)))
-        return self._normals
-
-    @property
-    def unit_normals(self) -> np.ndarray:
-        if self._unit_normals is None:
-            n = self.normals
+    def triangle_normals(self, ids, unit: bool = False) -> np.ndarray:
+        """(N, 3) float64 geometric normals (v1 - v0) x (v2 - v0) of triangles ``ids``, unit
+        length with ``unit``: made for the hits asked about, not for every triangle of a scene
+        that may have tens of millions."""
+        f = np.asarray(self.soup.faces)[np.asarray(ids, np.int64)].astype(np.int64)
+        v0, v1, v2 = (np.asarray(self.soup.vertices)[f[:, k]].astype(np.float64) for k in range(3))
+        n = np.cross(v1 - v0, v2 - v0) if len(f) else np.zeros((0, 3))
+        if unit:
             with np.errstate(invalid="ignore"):
-                self._unit_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        return self._unit_normals
+                n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return n
 
     def accel(self, cfg):
         """The BVH packed for ``cfg`` (its layout and stack size), packed once."""
@@ -73,14 +65,14 @@ class PreparedScene:
 
     def hit_normals(self, ids, points, unit: bool = False) -> np.ndarray:
         """(N, 3) float64 geometric normals at hit ``points`` on primitives ``ids``: a
-        triangle's (normals, or unit_normals with ``unit``), an analytic primitive's at the
-        point (unit)."""
+        triangle's (triangle_normals, unit length with ``unit``), an analytic primitive's at
+        the point (unit)."""
         ids = np.asarray(ids, np.int64)
         points = np.asarray(points, np.float64)
         m, top = self.soup.n_triangles, self.soup.n_primitives
         tri, ana, inst = ids < m, (ids >= m) & (ids < top), ids >= top
         out = np.empty((len(ids), 3))
-        out[tri] = (self.unit_normals if unit else self.normals)[ids[tri]]
+        out[tri] = self.triangle_normals(ids[tri], unit)
         if ana.any():
             out[ana] = self.soup.analytic.normals(ids[ana] - m, points[ana])
         if inst.any():
