@@ -57,22 +57,22 @@ def triangle_records_of(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
     watertight) never hit it either, where rounding would otherwise give a sliver. -0.0 is
     stored as +0.0 so that it cannot be mistaken for the leaf terminator.
     """
-    p0, p1, p2 = (np.asarray(a, np.float64).T.copy() for a in (v0, v1, v2))    # (3, M): a row per axis
-    e0, e1 = p0 - p2, p1 - p2
-    n = _cross(e0, e1)
-    # The inverse of the matrix with columns e0, e1, n by its adjugate: rows e1 x n, n x e0,
-    # e0 x e1 = n over det = n . n (an LU inverse's values to float64 rounding).
-    det = _dot(n, n)
-    scale = np.sqrt(_dot(e0, e0) * _dot(e1, e1) * det)
-    ok = np.isfinite(det) & (np.abs(det) > 1e-12 * scale) & (scale > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):   # non-finite: never hit
+        p0, p1, p2 = (np.asarray(a, np.float64).T.copy() for a in (v0, v1, v2))    # (3, M): a row per axis
+        e0, e1 = p0 - p2, p1 - p2
+        n = _cross(e0, e1)
+        # The inverse of the matrix with columns e0, e1, n by its adjugate: rows e1 x n, n x e0,
+        # e0 x e1 = n over det = n . n (an LU inverse's values to float64 rounding).
+        det = _dot(n, n)
+        scale = np.sqrt(_dot(e0, e0) * _dot(e1, e1) * det)
+        ok = np.isfinite(det) & (np.abs(det) > 1e-12 * scale) & (scale > 0)
         inv_det = np.where(ok, 1.0 / det, 0.0)
-    inv = [_cross(e1, n) * inv_det, _cross(n, e0) * inv_det, n * inv_det]
-    inv = [np.where(ok, r, 0.0) for r in inv]
-    w = [-_dot(r, p2) for r in inv]                  # translation column of the inverse
-    big = np.finfo(np.float32).max
-    for r, t in zip(inv, w):
-        ok &= (np.abs(r) <= big).all(axis=0) & (np.abs(t) <= big)
+        inv = [_cross(e1, n) * inv_det, _cross(n, e0) * inv_det, n * inv_det]
+        inv = [np.where(ok, r, 0.0) for r in inv]
+        w = [-_dot(r, p2) for r in inv]                  # translation column of the inverse
+        big = np.finfo(np.float32).max
+        for r, t in zip(inv, w):
+            ok &= (np.abs(r) <= big).all(axis=0) & (np.abs(t) <= big)
     woop = np.empty((len(ok), 3, 4), np.float32)
     for k, (r, t) in enumerate(((inv[2], -w[2]), (inv[0], w[0]), (inv[1], w[1]))):
         woop[:, k, :3], woop[:, k, 3] = r.T, t

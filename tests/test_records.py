@@ -1,0 +1,85 @@
+"""The host side of packing: Woop records (layout/woop.py) against their definition, the
+chunked path against one pass, and the aligned buffers uploads hand over without a copy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from travlab.drjit_kernels.backend import aligned_zeros, upload
+from travlab.drjit_kernels.layout.woop import CHUNK, triangle_records, triangle_records_of
+
+
+def hostile_triangles(m: int, seed: int = 0) -> np.ndarray:
+    """(m, 3, 3) float32: unit-sized triangles, with tiny, huge, far, degenerate, sliver and
+    non-finite ones among them."""
+    rng = np.random.default_rng(seed)
+    t = rng.normal(size=(m, 3, 3)).astype(np.float32)
+    k = m // 8
+    t[:k] *= np.float32(1e-6)
+    t[k:2 * k] *= np.float32(1e30)
+    t[2 * k:3 * k] += np.float32(1e5)
+    t[3 * k:4 * k, 2] = t[3 * k:4 * k, 0]                                   # two corners equal
+    t[4 * k:5 * k, 1] = t[4 * k:5 * k, 0] * np.float32(1 + 1e-6)             # slivers
+    t[5 * k:5 * k + 10, 1, 2] = np.nan
+    t[5 * k + 10:5 * k + 20, 0, 0] = np.inf
+    t[6 * k:7 * k, :, 2] = 0.0                                               # in an axis plane
+    return t
+
+
+def test_records_in_chunks_equal_one_pass():
+    t = hostile_triangles(3 * CHUNK + 17)
+    one = triangle_records_of(t[:, 0], t[:, 1], t[:, 2])
+    chunked = triangle_records(t[:, 0], t[:, 1], t[:, 2])
+    for a, b in zip(one, chunked):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+def test_woop_rows_map_the_triangle_to_the_unit_triangle():
+    """Row 1 and row 2 give a point's (u, v) with v0 -> (1, 0), v1 -> (0, 1), v2 -> (0, 0); row 0
+    its signed distance along the normal, 0 on the triangle: the definition, in float64."""
+    rng = np.random.default_rng(1)
+    t = (rng.normal(size=(5000, 3, 3)) * rng.uniform(0.01, 100, (5000, 1, 1))
+         + rng.uniform(-1e3, 1e3, (5000, 1, 3))).astype(np.float32)
+    woop, verts = triangle_records(t[:, 0], t[:, 1], t[:, 2])
+    w = woop.astype(np.float64)
+    p = t.astype(np.float64)
+    dist = np.einsum("mi,mvi->mv", w[:, 0, :3], p) - w[:, 0, 3][:, None]
+    u = np.einsum("mi,mvi->mv", w[:, 1, :3], p) + w[:, 1, 3][:, None]
+    v = np.einsum("mi,mvi->mv", w[:, 2, :3], p) + w[:, 2, 3][:, None]
+    # float32 rows: the error grows with the triangle's distance from the origin over its size
+    size = np.linalg.norm(p[:, 0] - p[:, 2], axis=1) + np.linalg.norm(p[:, 1] - p[:, 2], axis=1)
+    tol = 1e-5 * (1 + np.abs(p).max(axis=(1, 2)) / size)
+    assert (np.abs(u - [1, 0, 0]) <= tol[:, None]).all()
+    assert (np.abs(v - [0, 1, 0]) <= tol[:, None]).all()
+    assert (np.abs(dist) <= tol[:, None]).all()
+    assert np.array_equal(verts[:, :, :3], t)
+
+
+def test_degenerate_and_nonfinite_triangles_get_the_never_hit_record():
+    t = hostile_triangles(4000)
+    woop, verts = triangle_records(t[:, 0], t[:, 1], t[:, 2])
+    k = len(t) // 8
+    bad = np.zeros(len(t), bool)
+    bad[3 * k:4 * k] = True                       # a repeated corner: zero area
+    bad[5 * k:5 * k + 20] = True                  # NaN, inf
+    never = (woop[:, 0] == [0, 0, 0, 1]).all(axis=1) & (woop[:, 1:] == 0).all(axis=(1, 2))
+    assert never[bad].all()
+    assert np.isnan(verts[bad, :, :3]).all()
+    assert not never[:k].any() and not never[6 * k:7 * k].any()   # tiny and axis-plane ones are real
+    assert not np.signbit(woop[:, :, 0][woop[:, :, 0] == 0]).any()   # no -0.0: it ends a leaf
+
+
+def test_aligned_buffers_go_to_the_backend_as_they_are():
+    a = aligned_zeros((1000, 4), np.float32)
+    assert a.ctypes.data % 64 == 0 and a.flags.c_contiguous and not a.any()
+    a[:] = np.arange(4000, dtype=np.float32).reshape(1000, 4)
+    fresh = upload(a, type_of_float())
+    copied = upload(a[1:], type_of_float())      # unaligned: copied
+    assert np.array_equal(np.array(fresh), a.reshape(-1))
+    assert np.array_equal(np.array(copied), a[1:].reshape(-1))
+
+
+def type_of_float():
+    from travlab.drjit_kernels.backend import backend
+    return backend().Float
