@@ -16,7 +16,7 @@ import numpy as np
 from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.config import parse_config_spec
 from travlab.drjit_kernels.cpu_target import llvm_target
-from travlab.drjit_kernels.layout.instances import woop_ratio
+from travlab.drjit_kernels.layout.instances import bvh_woop_ratio
 from travlab.drjit_kernels.memory import check_trace_memory
 from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
 from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
@@ -226,7 +226,7 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
               "instances": len(data.soup.instances) if data.soup.instances is not None else 0,
               "instanced_primitives": data.soup.n_instanced,
               "build_seconds": data.build_seconds, "bvh": data.bvh.stats(),
-              "woop_error_ratio": woop_ratio(data.bvh),
+              "woop_error_ratio": bvh_woop_ratio(data.bvh),
               "resolution": list(setup.resolution),
               "skipped_shapes": data.soup.skipped, "nonfinite_shapes": data.soup.nonfinite}
     for ray_type in opts.ray_types:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from travlab import drjit_kernels as dk
 from travlab.drjit_kernels.backend import aligned_zeros, upload
 from travlab.drjit_kernels.layout.woop import CHUNK, triangle_records, triangle_records_of
 
@@ -78,6 +79,19 @@ def test_aligned_buffers_go_to_the_backend_as_they_are():
     copied = upload(a[1:], type_of_float())      # unaligned: copied
     assert np.array_equal(np.array(fresh), a.reshape(-1))
     assert np.array_equal(np.array(copied), a[1:].reshape(-1))
+
+
+def test_the_woop_ratio_follows_the_vertices_packed():
+    """Both layouts and the bench row share one Woop error ratio per BVH, but only for the very
+    arrays it was made from: packing other vertices makes it anew."""
+    from checks import soup
+    v, f = soup(0, m=300)
+    bvh = dk.build(v, f, cache=False)
+    near = dk.pack(bvh).woop_ratio
+    assert dk.pack(bvh, layout="cwbvh8").woop_ratio == near
+    far = dk.pack(bvh, vertices=(v + np.float32(1e5)).astype(np.float32), faces=f).woop_ratio
+    assert far > 100 * near
+    assert dk.pack(bvh).woop_ratio == near
 
 
 def type_of_float():

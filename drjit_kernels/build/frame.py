@@ -83,12 +83,3 @@ def woop_error_ratio(vertices, faces) -> float:
     if not len(h):
         return 0.0
     return precision.ERR * precision.EPS32 * radius / np.median(h)
-
-
-def level_woop_ratio(tree, vertices, faces) -> float:
-    """woop_error_ratio of one level of a BVH (``vertices`` in its frame), computed once per
-    tree: every layout packed from it asks."""
-    ratio = tree.__dict__.get("_woop_ratio")
-    if ratio is None:
-        ratio = tree.__dict__["_woop_ratio"] = woop_error_ratio(vertices, faces)
-    return ratio

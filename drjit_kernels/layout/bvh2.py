@@ -24,10 +24,9 @@ import numpy as np
 
 from ..backend import aligned_zeros, backend, upload
 from ..build.bvh import BVH
-from ..build.frame import level_woop_ratio
 from .fetch import FetchSources
 from ..memory import bvh2_bytes, check_pack_memory
-from .instances import INSTANCE_EXIT, instance_records, levels, two_level_depth
+from .instances import INSTANCE_EXIT, bvh_woop_ratio, instance_records, levels, two_level_depth
 from .woop import TERMINATOR_BITS, analytic_records, primitive_records
 
 
@@ -145,7 +144,7 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
                          f"{stack_size} entries (needs stack_size >= {depth + 1})")
     check_pack_memory(*bvh2_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the bvh2 layout")
-    parts, node_rows, slot_rows, roots, ratios, records = [], 0, 0, [], [], []
+    parts, node_rows, slot_rows, roots, records = [], 0, 0, [], []
     for tree, v, f, a in levels(bvh, vertices, faces):
         nodes, tris, verts, tri_index = pack_arrays(tree, v, f, a, sum(len(r) // 4 for r in records))
         code = nodes.view(np.int32)[:, 12:14]
@@ -153,7 +152,6 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
         roots.append(4 * node_rows)
         parts.append((nodes, tris, verts, tri_index))
         node_rows, slot_rows = node_rows + len(nodes), slot_rows + len(tris)
-        ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
     nodes, tris, verts, tri_index = (parts[0] if len(parts) == 1 else
@@ -163,8 +161,9 @@ def pack_bvh2(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int
     t = backend()
     inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
     return Bvh2(nodes=upload(nodes, t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
-                verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True), n_nodes=len(nodes), n_slots=len(tris),
-                n_triangles=int(bvh.n_triangles), depth=depth, stack_size=stack_size,
-                backend=t.name, bvh=bvh, origin=tuple(bvh.origin), woop_ratio=max(ratios),
+                verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True),
+                n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles), depth=depth,
+                stack_size=stack_size, backend=t.name, bvh=bvh, origin=tuple(bvh.origin),
+                woop_ratio=bvh_woop_ratio(bvh, vertices, faces),
                 prims=upload(np.concatenate(records), t.Float) if records else None,
                 instances=upload(inst, t.Float) if inst is not None else None)

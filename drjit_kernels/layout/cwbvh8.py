@@ -35,10 +35,9 @@ import numpy as np
 from ..backend import aligned_zeros, backend, upload
 from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
-from ..build.frame import level_woop_ratio
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
-from .instances import instance_records, levels, two_level_depth
+from .instances import bvh_woop_ratio, instance_records, levels, two_level_depth
 from .woop import analytic_records, primitive_records
 
 WIDTH = 8
@@ -254,7 +253,7 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
     if depth > stack_size - 1:
         raise ValueError(f"the 8-wide BVH has depth {depth}, too deep for a traversal stack "
                          f"of {stack_size} entries (needs stack_size >= {depth + 1})")
-    parts, n_nodes, n_tris, roots, ratios, records = [], 0, 0, [], [], []
+    parts, n_nodes, n_tris, roots, records = [], 0, 0, [], []
     for (tree, v, f, a), w in zip(trees, wides):
         nodes, tris, verts, tri_index, _ = pack_arrays(w, v, f, a, sum(len(r) // 4 for r in records))
         T = len(tri_index) if len(w.leaf_prims) else 0
@@ -264,7 +263,6 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
         roots.append(n_nodes)
         parts.append((nodes, tris[:3 * T], verts[:3 * T], tri_index[:T]))
         n_nodes, n_tris = n_nodes + len(nodes), n_tris + T
-        ratios.append(level_woop_ratio(tree, v, f))
         if a is not None:
             records.append(analytic_records(a))
     nodes, tris, verts, tri_index = (parts[0] if len(parts) == 1 else
@@ -277,6 +275,6 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
                   verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
                   depth=depth, stack_size=stack_size, backend=t.name, bvh=bvh, wide=wides[0],
-                  origin=tuple(bvh.origin), woop_ratio=max(ratios),
+                  origin=tuple(bvh.origin), woop_ratio=bvh_woop_ratio(bvh, vertices, faces),
                   prims=upload(np.concatenate(records), t.Float) if records else None,
                   instances=upload(inst, t.Float) if inst is not None else None)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..build.frame import level_woop_ratio, to_frame
+from ..build.frame import to_frame, woop_error_ratio
 
 #: the stack entry that ends an instance's traversal (the ray goes back to the top level);
 #: positive and never a node address (addresses stay below it) nor the entrypoint sentinel.
@@ -24,10 +24,17 @@ def levels(bvh, vertices, faces):
     return out
 
 
-def woop_ratio(bvh) -> float:
-    """The Woop error ratio of ``bvh``'s worst level (build/frame.py): what a packed accel of it
-    holds as ``woop_ratio``, without packing one."""
-    return max(level_woop_ratio(tree, v, f) for tree, v, f, _ in levels(bvh, bvh.vertices, bvh.faces))
+def bvh_woop_ratio(bvh, vertices=None, faces=None) -> float:
+    """The Woop error ratio (build/frame.py) of ``bvh``'s worst level over ``vertices`` and
+    ``faces`` (the BVH's own by default): what a packed accel of it holds as ``woop_ratio``.
+    Kept on the BVH for those very arrays, so that both layouts and the bench row ask once."""
+    vertices = bvh.vertices if vertices is None else vertices
+    faces = bvh.faces if faces is None else faces
+    kept = bvh.__dict__.get("_woop_ratio")
+    if kept is None or kept[0] is not vertices or kept[1] is not faces:
+        ratio = max(woop_error_ratio(v, f) for _, v, f, _ in levels(bvh, vertices, faces))
+        kept = bvh.__dict__["_woop_ratio"] = (vertices, faces, ratio)
+    return kept[2]
 
 
 def two_level_depth(depths, entering: int) -> int:

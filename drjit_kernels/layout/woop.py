@@ -39,7 +39,8 @@ def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
     verts = np.empty((m, 3, 4), np.float32)
 
     def chunk(i):
-        woop[i:i + CHUNK], verts[i:i + CHUNK] = triangle_records_of(v0[i:i + CHUNK], v1[i:i + CHUNK], v2[i:i + CHUNK])
+        part = slice(i, i + CHUNK)
+        woop[part], verts[part] = triangle_records_of(v0[part], v1[part], v2[part])
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     with ThreadPoolExecutor(max_workers=min(8, cores)) as pool:
