@@ -10,9 +10,11 @@ crytek_sponza and bunny:
     sah      357 - 651 (1,800 at 1k: fixed cost)  900
     sweep    331 - 509                            550
     sbvh     409 - 1,083 (1.38 references/tri)    1,500
-    pack     770 - 860 per triangle reference     1,000
+    pack     425 - 479 per triangle reference     550 (bvh2 425, cwbvh8's collapse and
+                                                  pack 456 - 479, on a soup of 1M)
 
-plus FIXED_BYTES for the interpreter's working set. The device builders (lbvh, ploc, dsbvh) hold
+plus FIXED_BYTES for the interpreter's working set (and for a pack PACK_CHUNK_BYTES, the
+temporaries of its record workers). The device builders (lbvh, ploc, dsbvh) hold
 their arrays on the active backend's device and the finished tree on the host: peak
 resident growth on LLVM, where both are host memory, was 356 (lbvh) and 456 (ploc) bytes
 per triangle on a random soup of 1M triangles (single-triangle leaves: the most nodes), and

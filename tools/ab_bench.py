@@ -33,12 +33,18 @@ OWN_CODE = ("import drjit_kernels, pathlib; "
             "'commit with src/travlab needs src and pyproject.toml too)') if _t not in _f.parents else None")
 
 
+def tree_env(tree: Path, **extra) -> dict:
+    """The environment of a process that imports ``tree``'s packages (the tree and its src/
+    first on PYTHONPATH), with ``extra`` variables set."""
+    path = os.pathsep.join(p for p in (str(tree.resolve()), str(tree.resolve() / "src"),
+                                        os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, **extra}
+
+
 def run_bench(tree: Path, bench_args: list, cache: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        path = os.pathsep.join(p for p in (str(tree.resolve()), str(tree.resolve() / "src"),
-                                            os.environ.get("PYTHONPATH", "")) if p)
-        env = {**os.environ, "PYTHONPATH": path, "TRAVLAB_CACHE": str(cache)}
+        env = tree_env(tree, TRAVLAB_CACHE=str(cache))
         # the old entry point, which trees from before the travlab namespace have too (later
         # ones load their own travlab from it: tree/src comes before an editable install's)
         boot = ("import sys, warnings; warnings.simplefilter('ignore', DeprecationWarning); "

@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import subprocess
 import sys
 import tempfile
 import textwrap
 from pathlib import Path
 
-from ab_bench import OWN_CODE, tree_id
+from ab_bench import OWN_CODE, tree_env, tree_id
 
 PACK = f"OWN_CODE = {OWN_CODE!r}\n" + textwrap.dedent("""
     import json, sys, time, warnings
@@ -48,10 +47,8 @@ PACK = f"OWN_CODE = {OWN_CODE!r}\n" + textwrap.dedent("""
 def pack_once(tree: Path, scene: str, builder: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "row.json"
-        path = os.pathsep.join(p for p in (str(tree.resolve()), str(tree.resolve() / "src"),
-                                            os.environ.get("PYTHONPATH", "")) if p)
-        subprocess.run([sys.executable, "-c", PACK, scene, builder, str(out), str(tree.resolve())], check=True, cwd=tmp,
-                       env={**os.environ, "PYTHONPATH": path})
+        subprocess.run([sys.executable, "-c", PACK, scene, builder, str(out), str(tree.resolve())],
+                       check=True, cwd=tmp, env=tree_env(tree))
         return json.loads(out.read_text())
 
 

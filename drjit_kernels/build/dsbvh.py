@@ -35,7 +35,7 @@ import numpy as np
 from ..backend import concat as cat, plain_types
 from .bvh import BVH, MAX_DEPTH
 from .device_prims import inverse_extent, scaled_half_area, triangle_corners
-from .presplit import component as _component, nonempty, side_boxes
+from .presplit import component, nonempty, side_boxes
 
 BINS = 32
 """Bins per axis of a node with at least that many references (object and spatial)."""
@@ -251,8 +251,8 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
         lane_first = dr.gather(t.UInt32, base, lane_node) + lane_axis * lane_nb
         c_lo, c_hi = cbox.get(lane_node)
         n_lo, n_hi = nbox.get(lane_node)
-        c_lo_a, c_ext = _component(c_lo, lane_axis), _component(c_hi - c_lo, lane_axis)
-        n_lo_a, n_ext = _component(n_lo, lane_axis), _component(n_hi - n_lo, lane_axis)
+        c_lo_a, c_ext = component(c_lo, lane_axis), component(c_hi - c_lo, lane_axis)
+        n_lo_a, n_ext = component(n_lo, lane_axis), component(n_hi - n_lo, lane_axis)
         c_scale = dr.select(c_ext > 0, t.Float(lane_nb) / c_ext, 0.0)
         n_step = n_ext / t.Float(lane_nb)
         n_scale = dr.select(n_ext > 0, t.Float(lane_nb) / n_ext, 0.0)
@@ -334,7 +334,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
             r_axis = dr.gather(t.UInt32, axis, node)
             r_plane = dr.gather(t.UInt32, plane, node)
             s = 3 * node + r_axis
-            c_b = _bin(t, _component(centre, r_axis), dr.gather(t.Float, c_lo_a, s), dr.gather(t.Float, c_scale, s), r_nb)
+            c_b = _bin(t, component(centre, r_axis), dr.gather(t.Float, c_lo_a, s), dr.gather(t.Float, c_scale, s), r_nb)
             go_left = dr.select(r_kind == 0, c_b <= r_plane, rank < dr.gather(t.UInt32, cnt, node) // 2) & ~ref_leaf
             go_right = ~go_left & ~ref_leaf
             lb_lo, lb_hi, rb_lo, rb_hi = (t.Array3f(x) for x in (level.lo, level.hi, level.lo, level.hi))
@@ -345,7 +345,7 @@ def spatial_hierarchy(vertices, faces, ids, lo, hi, *, alpha: float, node_cost: 
                 c_ids, c_lo, c_hi, c_axis, c_plane, c_s = (dr.gather(type(x), x, cut) for x in
                                                            (level.ids, level.lo, level.hi, r_axis, r_plane, s))
                 pos = dr.fma(t.Float(c_plane + 1), dr.gather(t.Float, n_step, c_s), dr.gather(t.Float, n_lo_a, c_s))
-                a_lo, a_hi = _component(c_lo, c_axis), _component(c_hi, c_axis)
+                a_lo, a_hi = component(c_lo, c_axis), component(c_hi, c_axis)
                 l_lo, l_hi, rr_lo, rr_hi = _cut(t, corners(c_ids), c_ids < tri_count, c_axis, pos, c_lo, c_hi)
                 l_ok, r_ok = nonempty(l_lo, l_hi), nonempty(rr_lo, rr_hi)
                 whole_left, whole_right = a_hi <= pos, a_lo >= pos
