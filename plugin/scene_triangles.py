@@ -77,6 +77,37 @@ def _shape_name(shape) -> str:
     return f"{kind} '{shape.id()}'"
 
 
+FLOAT32_EXACT = 1 << 24
+"""Integers up to 2^24 are exact in float32; above it, only multiples of 2, 4, ..."""
+
+
+def rounded_face_indices(faces: np.ndarray, vertex_count: int) -> int:
+    """How many triangles of a mesh with more than 2^24 vertices refer to a vertex above 2^24,
+    when every such reference is a float32 value and none of them odd: the signature of
+    Mitsuba 3's PLY loader reading signed ('int') vertex indices through float32, which
+    rounds index 16,777,217 to 16,777,216 and so on. 0 otherwise (a real mesh that large
+    refers to its odd vertices too)."""
+    if vertex_count <= FLOAT32_EXACT or not len(faces):
+        return 0
+    high = faces >= FLOAT32_EXACT
+    refs = faces[high]
+    if len(refs) < 16 or np.any(refs & 1) or np.any(refs.astype(np.float32).astype(np.uint64) != refs):
+        return 0
+    return int(np.count_nonzero(high.any(axis=1)))
+
+
+def _check_indices(shape, faces: np.ndarray, vertex_count: int, where: str = "") -> None:
+    bad = rounded_face_indices(faces, vertex_count)
+    if bad:
+        raise SceneError(
+            f"{where}{_shape_name(shape)}: {bad:,} of its {len(faces):,} triangles refer to vertices above "
+            f"16,777,216 only by even, float32-rounded indices ({vertex_count:,} vertices): Mitsuba's PLY "
+            "loader reads signed ('int') vertex indices through float32, so these triangles are not the "
+            "file's, for Mitsuba and travlab alike. Write the PLY with unsigned vertex indices "
+            "('property list uchar uint vertex_indices'; travlab.scenes.procedural.write_ply does) or split the mesh "
+            "into parts of at most 16,777,216 vertices.")
+
+
 def load_scene(path, **params) -> mi.Scene:
     """mi.load_file with errors that name the file."""
     path = os.fspath(path)
@@ -153,6 +184,7 @@ def _group(group):
     for m in meshes:
         v = np.array(m.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
         f = np.array(m.faces_buffer(), dtype=np.uint32).reshape(-1, 3)
+        _check_indices(m, f, len(v), f"shapegroup '{group.id()}': ")
         if len(f) and not np.isfinite(v[f.astype(np.int64)]).all():
             raise SceneError(f"shapegroup '{group.id()}': {_shape_name(m)} has triangles with NaN or infinite "
                              "vertex coordinates")
@@ -265,6 +297,7 @@ def scene_triangles(scene, skip_unsupported: bool = False, drop_nonfinite: bool 
     for m in meshes:
         v = np.array(m.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
         f = np.array(m.faces_buffer(), dtype=np.uint32).reshape(-1, 3)
+        _check_indices(m, f, len(v))
         bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)[f.astype(np.int64)].all(axis=1))) if len(f) else 0
         if bad:
             nonfinite.append(f"{_shape_name(m)} ({bad:,} of {len(f):,})")

@@ -190,3 +190,51 @@ def test_nonfinite_triangles_dropped_render_like_mitsuba():
     ours = np.array(mi.render(scene, integrator=mi.load_dict(props)))
     ref = np.array(mi.render(scene, integrator=mi.load_dict({**props, "reference": True})))
     assert np.array_equal(ours[..., 4] > 0, ref[..., 4] > 0) and (ours[..., 4] > 0).mean() > 0.3
+
+
+def test_rounded_face_indices_signature():
+    """The float32-rounding signature: every reference above 2^24 even and a float32 value,
+    in a mesh with more than 2^24 vertices; anything else is a real mesh."""
+    from travlab.plugin.scene_triangles import FLOAT32_EXACT as E, rounded_face_indices
+    rng = np.random.default_rng(0)
+    low = rng.integers(0, E, (100, 3)).astype(np.uint32)
+    even = (E + 2 * rng.integers(0, 1000, (40, 3))).astype(np.uint32)
+    faces = np.concatenate([low, even])
+    assert rounded_face_indices(faces, E + 4000) == 40
+    assert rounded_face_indices(faces, E) == 0                     # 2^24 vertices: all exact
+    assert rounded_face_indices(low, E + 4000) == 0
+    odd = faces.copy()
+    odd[-1, 0] += 1                                                 # one odd reference: a real mesh
+    assert rounded_face_indices(odd, E + 4000) == 0
+    above = faces.copy()
+    above[-1, 0] = 2 * E + 2                                        # not a float32 value (spacing 4)
+    assert rounded_face_indices(above, 2 * E + 10) == 0
+    assert rounded_face_indices(even[:5], E + 4000) == 0            # too few references to tell
+
+
+@pytest.mark.slow
+def test_signed_ply_indices_above_2_24_are_refused_and_unsigned_ones_load_exactly(tmp_path):
+    """Mitsuba reads a PLY's signed vertex indices through float32: a mesh of more than 2^24
+    vertices loses its odd indices above 2^24. travlab refuses such a mesh, naming it and the
+    fix; the generator's unsigned indices load exactly."""
+    from travlab.scenes.procedural import write_ply
+    nv = (1 << 24) + 4096
+    v = np.zeros((nv, 3), np.float32)
+    v[:, 0] = np.arange(nv, dtype=np.float32) % 4096
+    v[:, 1] = np.arange(nv) // 4096
+    v[:, 2] = np.arange(nv) % 3
+    first = (1 << 24) + 3 * np.arange(1000)
+    faces = np.stack([first, first + 1, first + 2], axis=1).astype(np.uint32)
+    write_ply(tmp_path / "big.ply", v, faces)
+    del v
+    shape = '<shape type="ply" id="big"><string name="filename" value="{}"/></shape>'
+    soup = scene_triangles(load_scene(write(tmp_path, shape.format("big.ply"))))
+    assert np.array_equal(soup.faces, faces)
+
+    data = (tmp_path / "big.ply").read_bytes()
+    signed = data.replace(b"uchar uint vertex_indices", b"uchar int vertex_indices", 1)
+    (tmp_path / "signed.ply").write_bytes(signed)
+    del data, signed
+    scene = load_scene(write(tmp_path, shape.format("signed.ply"), "signed.xml"))
+    with pytest.raises(SceneError, match=r"'big': 1,000 of its 1,000 triangles .* float32.*uint vertex_indices"):
+        scene_triangles(scene)

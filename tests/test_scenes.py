@@ -199,7 +199,7 @@ def _read_ply(path):
     nv = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
     nf = int(next(line for line in header if line.startswith("element face")).split()[-1])
     V = np.frombuffer(data, "<f4", nv * 3, end).reshape(nv, 3)
-    rec = np.frombuffer(data, [("n", "u1"), ("i", "<i4", (3,))], nf, end + 12 * nv)
+    rec = np.frombuffer(data, [("n", "u1"), ("i", "<u4", (3,))], nf, end + 12 * nv)
     assert end + 12 * nv + 13 * nf == len(data)
     return header, V, rec
 
@@ -266,7 +266,7 @@ def test_ply_format(hall):
     body = [line for line in header if not line.startswith("comment")]
     assert body[2:] == [
         f"element vertex {len(V)}", "property float x", "property float y", "property float z",
-        f"element face {len(rec)}", "property list uchar int vertex_indices", "end_header",
+        f"element face {len(rec)}", "property list uchar uint vertex_indices", "end_header",
     ]
     assert len(rec) == hall.triangles
     assert np.all(rec["n"] == 3)

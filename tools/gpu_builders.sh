@@ -8,7 +8,8 @@
 #   tools/gpu_builders.sh WHEELS_DIR SCENES_DIR OUT_DIR
 # PLY files may travel xz-compressed (name.ply.xz) to fit the carry limit; they are unpacked
 # first. Step limits in seconds: T_TEST, T_BUILD, T_GEN, T_20M, T_SASS, T_2M (0 skips the step);
-# BUILD_SCENES and BUILD_ARGS pass scenes and options to gpu_device_build.py.
+# BUILD_SCENES and BUILD_ARGS pass scenes and options to gpu_device_build.py; BIG names the large
+# scene of step (3) (hall:20M unless told), whose files are named after it (bench_hall20M.json).
 set -uo pipefail
 wheels=${1:?wheels folder}; scenes=${2:?scenes folder}; out=${3:?output folder}
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheels"/*.whl 2>&1 | grep -v "already exists"
@@ -26,13 +27,14 @@ if python3 -c "import pytest" 2>/dev/null; then
 fi
 step ${T_BUILD:-200} python3 tools/gpu_device_build.py --out "$out/device_build.json" ${BUILD_ARGS:-} \
     ${BUILD_SCENES:-lego crytek_sponza hall:2M} 2>&1 | tail -30
-printf '%(%T)T generating hall:20M\n' -1
-step ${T_GEN:-120} python3 -c "from travlab.scenes.search import resolve; print(resolve('hall:20M'))" 2>&1 | tail -2
+big=${BIG:-hall:20M}; tag=${big//:/}
+printf '%(%T)T generating %s\n' -1 "$big"
+step ${T_GEN:-120} python3 -c "from travlab.scenes.search import resolve; import sys; print(resolve(sys.argv[1]))" "$big" 2>&1 | tail -2
 start=$(date +%s)
-step ${T_20M:-150} "${tl[@]}" bench hall:20M --variant cuda_ad_rgb --builder ploc \
-    --configs auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/bench_hall20M.json" 2>&1 \
-    | while IFS= read -r line; do printf '%(%T)T %s\n' -1 "$line"; done | tee "$out/hall20M_log.txt" | tail -12
-echo "hall:20M bench wall seconds (scene generated beforehand): $(( $(date +%s) - start ))" | tee "$out/hall20M_wall.txt"
+step ${T_20M:-150} "${tl[@]}" bench "$big" --variant cuda_ad_rgb --builder ploc \
+    --configs auto,baseline:layout=cwbvh8:int_minmax=true --json "$out/bench_$tag.json" 2>&1 \
+    | while IFS= read -r line; do printf '%(%T)T %s\n' -1 "$line"; done | tee "$out/${tag}_log.txt" | tail -12
+echo "$big bench wall seconds (scene generated beforehand): $(( $(date +%s) - start ))" | tee "$out/${tag}_wall.txt"
 # the generated code of per-ray and packet kernels: registers, spills, SASS instructions (issue 14)
 step ${T_SASS:-90} python3 tools/cwbvh8_variants.py sibenik --variant cuda_ad_rgb --res 512x384 --spp2 4 --rounds 1 \
     --only "bvh2 baseline,bvh2 packet=4,bvh2 packet=8,cwbvh8,cwbvh8 packet=4" --out "$out/packet_code" 2>&1 | tail -6
