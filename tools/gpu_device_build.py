@@ -99,10 +99,15 @@ def timings(scenes, builders, repeats, echo) -> list:
         ref, v, f = scene_mesh(name, mi.variant())
         for b in builders:
             seconds, bvh = [], None
-            for _ in range(repeats if b in DEVICE_BUILDERS else 1):
-                t0 = perf_counter()
-                bvh = dk.build(v, f, builder=b, cache=False)
-                seconds.append(perf_counter() - t0)
+            try:
+                for _ in range(repeats if b in DEVICE_BUILDERS else 1):
+                    t0 = perf_counter()
+                    bvh = dk.build(v, f, builder=b, cache=False)
+                    seconds.append(perf_counter() - t0)
+            except MemoryError as e:                  # the memory check refused it: say so, go on
+                rows.append({"scene": ref.name, "triangles": int(len(f)), "builder": b, "error": str(e)})
+                echo(f"{ref.name} {b}: {e}")
+                continue
             rows.append({"scene": ref.name, "triangles": int(len(f)), "builder": b,
                          "build_seconds": statistics.median(seconds), "build_seconds_all": seconds,
                          "sah_cost": bvh.sah_cost, "depth": bvh.depth, "nodes": bvh.n_nodes})
