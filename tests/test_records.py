@@ -97,3 +97,17 @@ def test_the_woop_ratio_follows_the_vertices_packed():
 def type_of_float():
     from travlab.drjit_kernels.backend import backend
     return backend().Float
+
+
+def test_rows_beyond_float32_get_the_never_hit_record_without_a_warning():
+    """A triangle so small that its Woop rows overflow float32 (1 / 1e-20 squared) is never hit,
+    and making its record warns of nothing (the overflow is the documented case)."""
+    import warnings
+    rng = np.random.default_rng(2)
+    t = (rng.normal(size=(100, 3, 3)) * np.float32(1e-20) + np.float32(1.0)).astype(np.float32)
+    t[50:] = rng.normal(size=(50, 3, 3)).astype(np.float32) * np.float32(1e-20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        woop, verts = triangle_records(t[:, 0], t[:, 1], t[:, 2])
+    never = (woop[:, 0] == [0, 0, 0, 1]).all(axis=1) & (woop[:, 1:] == 0).all(axis=(1, 2))
+    assert never[50:].all() and np.isfinite(woop).all()

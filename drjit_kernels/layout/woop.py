@@ -75,8 +75,9 @@ def triangle_records_of(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
         for r, t in zip(inv, w):
             ok &= (np.abs(r) <= big).all(axis=0) & (np.abs(t) <= big)
     woop = np.empty((len(ok), 3, 4), np.float32)
-    for k, (r, t) in enumerate(((inv[2], -w[2]), (inv[0], w[0]), (inv[1], w[1]))):
-        woop[:, k, :3], woop[:, k, 3] = r.T, t
+    with np.errstate(over="ignore", invalid="ignore"):   # rows beyond float32: not ok, replaced below
+        for k, (r, t) in enumerate(((inv[2], -w[2]), (inv[0], w[0]), (inv[1], w[1]))):
+            woop[:, k, :3], woop[:, k, 3] = r.T, t
     woop[~ok] = 0.0
     woop[~ok, 0, 3] = 1.0
     woop[..., 0] += np.float32(0.0)                  # -0.0 -> +0.0
