@@ -109,7 +109,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
                                    to_frame(bvh.vertices if vertices is None else vertices, bvh.origin),
                                    bvh.faces if faces is None else faces,
                                    extra_boxes(bvh.analytic, bvh.instances, bvh.origin))
-        levels = _levels(tree["left"], tree["right"])
+        tree, levels = _breadth_first(tree)
         total = 2 * tree["left"].shape[0]
         dp = _costs(tree, levels, width, max_leaf, SahCost(node_cost, prim_cost), progress, total)
         wide = _reconstruct(tree, levels, dp, width, progress, total)
@@ -211,6 +211,30 @@ def _levels(left: np.ndarray, right: np.ndarray) -> list:
     return levels
 
 
+def _breadth_first(tree: dict):
+    """The tree renumbered in breadth-first order, and its levels as consecutive id ranges: the
+    passes below then read and write each level's rows, and its children's, in memory order.
+    Within a level the order is _levels' (the wide tree comes out the same)."""
+    levels = _levels(tree["left"], tree["right"])
+    order = np.concatenate(levels)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    out = {k: v[order] for k, v in tree.items() if k != "refs"}
+    for k in ("left", "right"):
+        out[k] = np.where(out[k] >= 0, rank[np.maximum(out[k], 0)], -1)
+    out["refs"] = tree["refs"]
+    starts = np.cumsum([0] + [level.size for level in levels])
+    # Level L's m inner nodes have the next level's first m nodes as left children, the next m
+    # as right ones, in order (_levels' frontier): _costs reads them as slices.
+    inner = np.flatnonzero(out["left"] >= 0)
+    lvl = np.searchsorted(starts, inner, side="right") - 1
+    m = np.bincount(lvl, minlength=len(levels))
+    k = np.arange(inner.size) - (np.cumsum(m) - m)[lvl]
+    assert np.array_equal(out["left"][inner], starts[lvl + 1] + k)
+    assert np.array_equal(out["right"][inner], starts[lvl + 1] + m[lvl] + k)
+    return out, [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
+
+
 def _dedup_rows(rows: np.ndarray, max_leaf: int):
     """Rows of ids padded with _PAD -> (distinct ids first, padded to max_leaf columns; their number)."""
     rows = np.sort(rows, axis=1)
@@ -246,6 +270,7 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
     tris = np.full(n_nodes, max_leaf + 1, np.int64)
     done = 0
     for level in reversed(levels):
+        below = level[-1] + 1                       # the next level: left children, then right ones
         leaves = level[left[level] < 0]
         if leaves.size:
             cols = np.arange(max_leaf)
@@ -255,10 +280,10 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
             cost[leaves, 1:] = sah.leaf(area[leaves], tris[leaves])[:, None]
         nodes = level[left[level] >= 0]
         if nodes.size:
-            l, r = left[nodes], right[nodes]
+            l, r = slice(below, below + nodes.size), slice(below + nodes.size, below + 2 * nodes.size)
             both = (tris[l] <= max_leaf) & (tris[r] <= max_leaf)
             if both.any():
-                rows, n = _dedup_rows(np.concatenate([small_refs[l[both]], small_refs[r[both]]], axis=1), max_leaf)
+                rows, n = _dedup_rows(np.concatenate([small_refs[l][both], small_refs[r][both]], axis=1), max_leaf)
                 fits = n <= max_leaf
                 small_refs[nodes[both][fits]], tris[nodes[both][fits]] = rows[fits], n[fits]
             # The level's rows are made whole and scattered once each.

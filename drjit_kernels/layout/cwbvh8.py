@@ -102,17 +102,15 @@ def assign_slots(wide: WideBVH) -> np.ndarray:
     cost = np.einsum("wcx,sx->wcs", centre - node_centre[:, None, :], octant_signs())
     cost[~filled] = np.inf
     perm = np.full((W, WIDTH), -1, np.int64)
-    child_free = filled.copy()
-    slot_free = np.ones((W, WIDTH), bool)
     rows = np.arange(W)
+    flat = cost.reshape(W, -1)
     for _ in range(WIDTH):
-        masked = np.where(child_free[:, :, None] & slot_free[:, None, :], cost, np.inf)
-        flat = masked.reshape(W, -1).argmin(axis=1)
-        c, s = flat // WIDTH, flat % WIDTH
-        ok = np.isfinite(masked.reshape(W, -1)[rows, flat])
-        perm[rows[ok], s[ok]] = c[ok]
-        child_free[rows[ok], c[ok]] = False
-        slot_free[rows[ok], s[ok]] = False
+        pair = flat.argmin(axis=1)
+        ok = np.isfinite(flat[rows, pair])
+        r, c, s = rows[ok], pair[ok] // WIDTH, pair[ok] % WIDTH
+        perm[r, s] = c
+        cost[r, c, :] = np.inf                      # the child and the slot are taken
+        cost[r, :, s] = np.inf
     # Empty children fill the free slots, in ascending order both.
     used = np.zeros((W, WIDTH), bool)
     placed = perm >= 0
