@@ -111,3 +111,19 @@ def test_rows_beyond_float32_get_the_never_hit_record_without_a_warning():
         woop, verts = triangle_records(t[:, 0], t[:, 1], t[:, 2])
     never = (woop[:, 0] == [0, 0, 0, 1]).all(axis=1) & (woop[:, 1:] == 0).all(axis=(1, 2))
     assert never[50:].all() and np.isfinite(woop).all()
+
+
+def test_face_records_gather_their_own_corners_and_fill_the_buffers_given():
+    """primitive_records of mesh triangles (corners gathered chunk by chunk, into ``out``) equal
+    one pass over corners gathered beforehand, bit for bit, in any order of the ids."""
+    from travlab.drjit_kernels.layout.woop import primitive_records
+    t = hostile_triangles(2 * CHUNK + 5, seed=3)
+    v = t.reshape(-1, 3)
+    f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
+    prims = np.random.default_rng(4).permutation(len(f))
+    ref = triangle_records_of(t[prims, 0], t[prims, 1], t[prims, 2])
+    out = (aligned_zeros((len(prims), 3, 4), np.float32), aligned_zeros((len(prims), 3, 4), np.float32))
+    got = primitive_records(v, f, None, prims, out=out)
+    assert got[0] is out[0] and got[1] is out[1]
+    for a, b in zip(ref, out):
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32))

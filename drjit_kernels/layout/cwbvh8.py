@@ -226,7 +226,7 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic
     tris = aligned_zeros((max(T, 1), 3, 4), np.float32)
     verts = aligned_zeros((max(T, 1), 3, 4), np.float32)
     if T:
-        tris[:T], verts[:T] = primitive_records(vertices, faces, analytic, prim, analytic_offset)
+        primitive_records(vertices, faces, analytic, prim, analytic_offset, out=(tris[:T], verts[:T]))
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
 
 

@@ -32,16 +32,30 @@ CHUNK = 1 << 16
 def triangle_records(v0: np.ndarray, v1: np.ndarray, v2: np.ndarray):
     """triangle_records_of, in chunks of CHUNK triangles on the CPU's cores (numpy releases the
     GIL in its loops): the same records, 3-5x faster for millions of triangles."""
-    m = len(v0)
-    if m <= CHUNK:
-        return triangle_records_of(v0, v1, v2)
-    woop = np.empty((m, 3, 4), np.float32)
-    verts = np.empty((m, 3, 4), np.float32)
+    return _in_chunks(len(v0), lambda part: (v0[part], v1[part], v2[part]))
+
+
+def face_records(vertices: np.ndarray, faces: np.ndarray, prims: np.ndarray, out=None):
+    """triangle_records of triangles ``prims`` of the mesh, each chunk gathering its own corners
+    (on the cores, like the records), written into ``out`` = (woop, verts) if given."""
+    v = np.asarray(vertices, np.float32)
+
+    def corners(part):
+        f = faces[prims[part]].astype(np.int64, copy=False)
+        return v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return _in_chunks(len(prims), corners, out)
+
+
+def _in_chunks(m: int, corners, out=None):
+    woop, verts = out if out is not None else (np.empty((m, 3, 4), np.float32), np.empty((m, 3, 4), np.float32))
 
     def chunk(i):
         part = slice(i, i + CHUNK)
-        woop[part], verts[part] = triangle_records_of(v0[part], v1[part], v2[part])
+        woop[part], verts[part] = triangle_records_of(*corners(part))
 
+    if m <= CHUNK:
+        chunk(0)
+        return woop, verts
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     with ThreadPoolExecutor(max_workers=min(8, cores)) as pool:
         list(pool.map(chunk, range(0, m, CHUNK)))
@@ -103,18 +117,17 @@ ANALYTIC_MARK = np.inf
 INSTANCE = 4
 
 
-def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0):
+def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0, out=None):
     """(woop, verts): the (N, 3, 4) float32 records of primitives ``prims`` (ids: triangles
     0..M-1 of ``faces``, then analytic primitives M..M+K-1 of ``analytic``, then instance
-    references), in both triangle arrays. An analytic primitive's or instance's is a marker
-    record (ANALYTIC_MARK, kind or INSTANCE, index): its analytic record is number
-    ``analytic_offset + k`` of the scene's, an instance's its index."""
+    references), in both triangle arrays (``out``, if given: written there). An analytic
+    primitive's or instance's is a marker record (ANALYTIC_MARK, kind or INSTANCE, index): its
+    analytic record is number ``analytic_offset + k`` of the scene's, an instance's its index."""
     prims = np.asarray(prims, np.int64)
     m = int(np.shape(faces)[0])
-    v = np.asarray(vertices, np.float32)
     if not len(prims) or prims.max() < m:
-        f = np.asarray(faces, np.int64)[prims]
-        return triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+        return face_records(vertices, np.asarray(faces), prims, out)
+    v = np.asarray(vertices, np.float32)
     n_analytic = len(analytic) if analytic is not None else 0
     woop = np.zeros((len(prims), 3, 4), np.float32)
     verts = np.zeros((len(prims), 3, 4), np.float32)
@@ -128,6 +141,9 @@ def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0
         index = np.where(inst, k - n_analytic, k + analytic_offset)
         mark = np.stack([np.full(len(k), ANALYTIC_MARK), kind, index, np.zeros(len(k))], axis=1)
         woop[~tri, 0] = verts[~tri, 0] = mark.astype(np.float32)
+    if out is not None:
+        out[0][...], out[1][...] = woop, verts
+        return out
     return woop, verts
 
 
