@@ -212,26 +212,23 @@ def _levels(left: np.ndarray, right: np.ndarray) -> list:
 
 
 def _breadth_first(tree: dict):
-    """The tree renumbered in breadth-first order, and its levels as consecutive id ranges: the
-    passes below then read and write each level's rows, and its children's, in memory order.
-    Within a level the order is _levels' (the wide tree comes out the same)."""
+    """The tree's structure renumbered in breadth-first order, and its levels as consecutive
+    id ranges: the passes below then read and write each level's rows, and its children's, in
+    memory order. Within a level the order is _levels' (the wide tree comes out the same), so
+    level L's m inner nodes have the next level's first m nodes as left children and the next
+    m as right ones, in order. ``order`` maps new ids to the input's, whose other arrays
+    (boxes, leaf ranges) are read through it; ``area`` is in the new order."""
     levels = _levels(tree["left"], tree["right"])
     order = np.concatenate(levels)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    out = {k: v[order] for k, v in tree.items() if k != "refs"}
-    for k in ("left", "right"):
-        out[k] = np.where(out[k] >= 0, rank[np.maximum(out[k], 0)], -1)
-    out["refs"] = tree["refs"]
     starts = np.cumsum([0] + [level.size for level in levels])
-    # Level L's m inner nodes have the next level's first m nodes as left children, the next m
-    # as right ones, in order (_levels' frontier): _costs reads them as slices.
-    inner = np.flatnonzero(out["left"] >= 0)
+    inner = np.flatnonzero((tree["left"] >= 0)[order])
     lvl = np.searchsorted(starts, inner, side="right") - 1
     m = np.bincount(lvl, minlength=len(levels))
     k = np.arange(inner.size) - (np.cumsum(m) - m)[lvl]
-    assert np.array_equal(out["left"][inner], starts[lvl + 1] + k)
-    assert np.array_equal(out["right"][inner], starts[lvl + 1] + m[lvl] + k)
+    left, right = np.full(order.size, -1, np.int64), np.full(order.size, -1, np.int64)
+    left[inner] = starts[lvl + 1] + k
+    right[inner] = left[inner] + m[lvl]
+    out = dict(tree, left=left, right=right, order=order, area=surface_area(tree["lo"], tree["hi"])[order])
     return out, [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
 
 
@@ -258,8 +255,9 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
     larger subtrees get max_leaf + 1 and cannot become leaf children.
     """
     left, right, first, count, refs = tree["left"], tree["right"], tree["first"], tree["count"], tree["refs"]
+    order = tree["order"]
     n_nodes = left.shape[0]
-    area = surface_area(tree["lo"], tree["hi"])
+    area = tree["area"]
     area = area / area[0] if area[0] > 0 else np.ones(n_nodes)
     cost = np.zeros((n_nodes, width + 1))
     dist = np.zeros((n_nodes, width + 1))
@@ -273,9 +271,9 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
         below = level[-1] + 1                       # the next level: left children, then right ones
         leaves = level[left[level] < 0]
         if leaves.size:
-            cols = np.arange(max_leaf)
-            rows = np.where(cols < count[leaves, None],
-                            refs[np.minimum(first[leaves, None] + cols, refs.shape[0] - 1)], _PAD)
+            cols, orig = np.arange(max_leaf), order[leaves]
+            rows = np.where(cols < count[orig, None],
+                            refs[np.minimum(first[orig, None] + cols, refs.shape[0] - 1)], _PAD)
             small_refs[leaves], tris[leaves] = _dedup_rows(rows, max_leaf)
             cost[leaves, 1:] = sah.leaf(area[leaves], tris[leaves])[:, None]
         nodes = level[left[level] >= 0]
@@ -371,10 +369,10 @@ def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total
     assert per_node.max() <= width
     rank = np.arange(sp.size) - (np.cumsum(per_node) - per_node)[sp]
 
-    lo, hi = tree["lo"], tree["hi"]
-    wide = _empty(lo[wide_bin], hi[wide_bin])
+    lo, hi, order = tree["lo"], tree["hi"], tree["order"]
+    wide = _empty(lo[order[wide_bin]], hi[order[wide_bin]])
     wide.child_kind[sp, rank], wide.child_node[sp, rank] = sk, sc
-    wide.child_lo[sp, rank], wide.child_hi[sp, rank] = lo[sb], hi[sb]
+    wide.child_lo[sp, rank], wide.child_hi[sp, rank] = lo[order[sb]], hi[order[sb]]
     is_leaf = sk == LEAF
     n = dp["tris"][sb[is_leaf]]
     wide.leaf_count[sp[is_leaf], rank[is_leaf]] = n
