@@ -113,7 +113,7 @@ def collapse_to_wide(bvh: BVH, width: int = 8, max_leaf: int = 3, node_cost: flo
         total = 2 * tree["left"].shape[0]
         dp = _costs(tree, levels, width, max_leaf, SahCost(node_cost, prim_cost), progress, total)
         wide = _reconstruct(tree, levels, dp, width, progress, total)
-        wide.sah_cost = float(node_cost + (dp["dist"][0, width] if tree["left"][0] >= 0 else dp["cost"][0, 1]))
+        wide.sah_cost = float(node_cost + (dp["root_dist"][width] if tree["left"][0] >= 0 else dp["root_cost"][1]))
     wide.n_triangles = int(bvh.n_triangles)
     wide.source_sah_cost = float(bvh.sah_cost)
     assert (wide.leaf_count.sum(axis=1) <= MAX_NODE_REFS).all()
@@ -259,8 +259,9 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
     n_nodes = left.shape[0]
     area = tree["area"]
     area = area / area[0] if area[0] > 0 else np.ones(n_nodes)
-    cost = np.zeros((n_nodes, width + 1))
-    dist = np.zeros((n_nodes, width + 1))
+    # C(n, i) per level only: a level reads just the next one's rows (its children).
+    cost_below = np.zeros((0, width + 1))
+    root_dist = np.zeros(width + 1)
     split = np.zeros((n_nodes, width + 1), np.int8)
     roots = np.ones((n_nodes, width + 1), np.int8)
     as_leaf = np.ones(n_nodes, bool)
@@ -268,14 +269,15 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
     tris = np.full(n_nodes, max_leaf + 1, np.int64)
     done = 0
     for level in reversed(levels):
-        below = level[-1] + 1                       # the next level: left children, then right ones
+        start, below = level[0], level[-1] + 1      # the next level: left children, then right ones
+        cost = np.zeros((level.size, width + 1))
         leaves = level[left[level] < 0]
         if leaves.size:
             cols, orig = np.arange(max_leaf), order[leaves]
             rows = np.where(cols < count[orig, None],
                             refs[np.minimum(first[orig, None] + cols, refs.shape[0] - 1)], _PAD)
             small_refs[leaves], tris[leaves] = _dedup_rows(rows, max_leaf)
-            cost[leaves, 1:] = sah.leaf(area[leaves], tris[leaves])[:, None]
+            cost[leaves - start, 1:] = sah.leaf(area[leaves], tris[leaves])[:, None]
         nodes = level[left[level] >= 0]
         if nodes.size:
             l, r = slice(below, below + nodes.size), slice(below + nodes.size, below + 2 * nodes.size)
@@ -285,7 +287,7 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
                 fits = n <= max_leaf
                 small_refs[nodes[both][fits]], tris[nodes[both][fits]] = rows[fits], n[fits]
             # The level's rows are made whole and scattered once each.
-            cl, cr = cost[l], cost[r]
+            cl, cr = cost_below[:nodes.size], cost_below[nodes.size:2 * nodes.size]
             d = np.zeros((nodes.size, width + 1))
             sp = np.zeros((nodes.size, width + 1), np.int8)
             for j in range(2, width + 1):
@@ -293,7 +295,9 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
                 k = np.argmin(candidates, axis=1)
                 sp[:, j] = k + 1
                 d[:, j] = np.take_along_axis(candidates, k[:, None], axis=1)[:, 0]
-            split[nodes], dist[nodes] = sp, d
+            split[nodes] = sp
+            if start == 0:
+                root_dist = d[0]
             a, tn = area[nodes], tris[nodes]
             c_leaf = np.where(tn <= max_leaf, sah.leaf(a, tn), np.inf)
             c_internal = sah.inner(a, d[:, width])
@@ -308,11 +312,12 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
                 c = np.where(more, d[:, i], c)
                 used = np.where(more, np.int8(i), used)
                 c_row[:, i], r_row[:, i] = c, used
-            cost[nodes], roots[nodes] = c_row, r_row
+            cost[nodes - start], roots[nodes] = c_row, r_row
+        cost_below = cost
         done += level.size
         if progress is not None:
             progress(done, total)
-    return dict(cost=cost, dist=dist, split=split, roots=roots, as_leaf=as_leaf, small_refs=small_refs, tris=tris)
+    return dict(root_cost=cost_below[0], root_dist=root_dist, split=split, roots=roots, as_leaf=as_leaf, small_refs=small_refs, tris=tris)
 
 
 def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total: int) -> WideBVH:
@@ -372,7 +377,8 @@ def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total
     lo, hi, order = tree["lo"], tree["hi"], tree["order"]
     wide = _empty(lo[order[wide_bin]], hi[order[wide_bin]])
     wide.child_kind[sp, rank], wide.child_node[sp, rank] = sk, sc
-    wide.child_lo[sp, rank], wide.child_hi[sp, rank] = lo[order[sb]], hi[order[sb]]
+    flat, src = sp * 8 + rank, order[sb]
+    wide.child_lo.reshape(-1, 3)[flat], wide.child_hi.reshape(-1, 3)[flat] = lo[src], hi[src]
     is_leaf = sk == LEAF
     n = dp["tris"][sb[is_leaf]]
     wide.leaf_count[sp[is_leaf], rank[is_leaf]] = n
