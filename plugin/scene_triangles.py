@@ -103,9 +103,9 @@ def _check_indices(shape, faces: np.ndarray, vertex_count: int, where: str = "")
             f"{where}{_shape_name(shape)}: {bad:,} of its {len(faces):,} triangles refer to vertices above "
             f"16,777,216 only by even, float32-rounded indices ({vertex_count:,} vertices): Mitsuba's PLY "
             "loader reads signed ('int') vertex indices through float32, so these triangles are not the "
-            "file's, for Mitsuba and travlab alike. Write the PLY with unsigned vertex indices "
-            "('property list uchar uint vertex_indices'; travlab.scenes.procedural.write_ply does) or split the mesh "
-            "into parts of at most 16,777,216 vertices.")
+            "file's, for Mitsuba and travlab alike. Write the PLY with unsigned vertex indices ('property "
+            "list uchar uint vertex_indices'; travlab.scenes.procedural.write_ply does) or split the mesh into "
+            "parts of at most 16,777,216 vertices.")
 
 
 def load_scene(path, **params) -> mi.Scene:

@@ -317,7 +317,8 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
         done += level.size
         if progress is not None:
             progress(done, total)
-    return dict(root_cost=cost_below[0], root_dist=root_dist, split=split, roots=roots, as_leaf=as_leaf, small_refs=small_refs, tris=tris)
+    return dict(root_cost=cost_below[0], root_dist=root_dist, split=split, roots=roots, as_leaf=as_leaf,
+                small_refs=small_refs, tris=tris)
 
 
 def _reconstruct(tree: dict, levels: list, dp: dict, width: int, progress, total: int) -> WideBVH:

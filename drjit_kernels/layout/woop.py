@@ -47,6 +47,8 @@ def face_records(vertices: np.ndarray, faces: np.ndarray, prims: np.ndarray, out
 
 
 def _in_chunks(m: int, corners, out=None):
+    """Records of m triangles, chunk by chunk on up to 8 threads; ``corners(part)`` gives a
+    chunk's (v0, v1, v2)."""
     woop, verts = out if out is not None else (np.empty((m, 3, 4), np.float32), np.empty((m, 3, 4), np.float32))
 
     def chunk(i):
