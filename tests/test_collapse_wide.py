@@ -421,3 +421,37 @@ def test_sibenik_sbvh(shared_scene):
         check_wide(wide, bvh)
         if max_leaf_size == 3:
             check_clipped_references(wide, bvh)
+
+
+@pytest.mark.parametrize("builder", ["sah", "sbvh", "ploc"])
+def test_row_chunks_on_threads_give_the_same_wide_tree_and_slots(monkeypatch, builder):
+    """The cost pass and the slot assignment in chunks of 7 rows on several threads (as large
+    scenes run them) give the one-chunk result bit for bit."""
+    from travlab.drjit_kernels.build import collapse_wide
+    from travlab.drjit_kernels.layout import cwbvh8
+    v, f = random_soup(3000, seed=5)
+    bvh = dk.build(v, f, builder=builder, cache=False)
+    whole = collapse_to_wide(bvh)
+    whole_slots = cwbvh8.assign_slots(whole)
+    monkeypatch.setattr(collapse_wide, "ROW_CHUNK", 7)
+    monkeypatch.setattr(cwbvh8, "SLOT_CHUNK", 7)
+    monkeypatch.setattr("travlab.drjit_kernels.parallel.cores", lambda: 4)
+    chunked = collapse_to_wide(bvh)
+    for name in ("lo", "hi", "child_kind", "child_node", "child_lo", "child_hi", "leaf_first", "leaf_count",
+                 "leaf_prims"):
+        assert np.array_equal(getattr(whole, name), getattr(chunked, name)), name
+    assert chunked.sah_cost == whole.sah_cost
+    assert np.array_equal(cwbvh8.assign_slots(chunked), whole_slots)
+
+
+def test_over_rows_covers_every_row_once():
+    from travlab.drjit_kernels.parallel import over_rows
+    seen = np.zeros(1000, np.int64)
+
+    def mark(part):
+        seen[part] += 1
+    over_rows(1000, 33, mark)
+    assert (seen == 1).all()
+    over_rows(0, 33, mark)
+    over_rows(10, 33, mark)
+    assert (seen[:10] == 2).all() and (seen[10:] == 1).all()

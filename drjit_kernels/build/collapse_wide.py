@@ -26,6 +26,7 @@ from time import perf_counter
 
 import numpy as np
 
+from ..parallel import over_rows
 from .bvh import BVH
 from .boxes import primitive_boxes
 from .frame import extra_boxes, to_frame
@@ -39,6 +40,9 @@ MAX_NODE_REFS = 24
 
 _PAD = np.int64(1) << 40
 """Filler of reference-id rows; sorts after every triangle id."""
+
+ROW_CHUNK = 1 << 15
+"""Nodes per chunk of the cost pass's row math (on the cores, parallel.over_rows)."""
 
 
 @dataclass
@@ -286,32 +290,38 @@ def _costs(tree: dict, levels: list, width: int, max_leaf: int, sah: SahCost, pr
                 rows, n = _dedup_rows(np.concatenate([small_refs[l][both], small_refs[r][both]], axis=1), max_leaf)
                 fits = n <= max_leaf
                 small_refs[nodes[both][fits]], tris[nodes[both][fits]] = rows[fits], n[fits]
-            # The level's rows are made whole and scattered once each.
-            cl, cr = cost_below[:nodes.size], cost_below[nodes.size:2 * nodes.size]
-            d = np.zeros((nodes.size, width + 1))
-            sp = np.zeros((nodes.size, width + 1), np.int8)
-            for j in range(2, width + 1):
-                candidates = cl[:, 1:j] + cr[:, j - 1:0:-1]
-                k = np.argmin(candidates, axis=1)
-                sp[:, j] = k + 1
-                d[:, j] = np.take_along_axis(candidates, k[:, None], axis=1)[:, 0]
-            split[nodes] = sp
+            # The level's rows are made whole, row chunks on the cores, and scattered once each.
+            m = nodes.size
+            cl, cr = cost_below[:m], cost_below[m:2 * m]
+            a, tn = area[nodes], tris[nodes]
+            d = np.zeros((m, width + 1))
+            sp = np.zeros((m, width + 1), np.int8)
+            c_row = np.zeros((m, width + 1))
+            r_row = np.ones((m, width + 1), np.int8)
+            leaf_row = np.zeros(m, bool)
+
+            def rows(part):
+                for j in range(2, width + 1):
+                    candidates = cl[part, 1:j] + cr[part, j - 1:0:-1]
+                    k = np.argmin(candidates, axis=1)
+                    sp[part, j] = k + 1
+                    d[part, j] = np.take_along_axis(candidates, k[:, None], axis=1)[:, 0]
+                c_leaf = np.where(tn[part] <= max_leaf, sah.leaf(a[part], tn[part]), np.inf)
+                c_internal = sah.inner(a[part], d[part, width])
+                leaf_row[part] = c_leaf <= c_internal
+                c = np.minimum(c_leaf, c_internal)
+                c_row[part, 1] = c
+                used = np.ones(c.size, np.int8)
+                for i in range(2, width + 1):
+                    more = d[part, i] < c
+                    c = np.where(more, d[part, i], c)
+                    used = np.where(more, np.int8(i), used)
+                    c_row[part, i], r_row[part, i] = c, used
+
+            over_rows(m, ROW_CHUNK, rows)
+            split[nodes], as_leaf[nodes] = sp, leaf_row
             if start == 0:
                 root_dist = d[0]
-            a, tn = area[nodes], tris[nodes]
-            c_leaf = np.where(tn <= max_leaf, sah.leaf(a, tn), np.inf)
-            c_internal = sah.inner(a, d[:, width])
-            as_leaf[nodes] = c_leaf <= c_internal
-            c = np.minimum(c_leaf, c_internal)
-            c_row = np.zeros((nodes.size, width + 1))
-            r_row = np.ones((nodes.size, width + 1), np.int8)
-            c_row[:, 1] = c
-            used = np.ones(nodes.size, np.int8)
-            for i in range(2, width + 1):
-                more = d[:, i] < c
-                c = np.where(more, d[:, i], c)
-                used = np.where(more, np.int8(i), used)
-                c_row[:, i], r_row[:, i] = c, used
             cost[nodes - start], roots[nodes] = c_row, r_row
         cost_below = cost
         done += level.size

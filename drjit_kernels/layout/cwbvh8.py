@@ -37,11 +37,14 @@ from ..build.bvh import BVH
 from ..build.collapse_wide import LEAF, INNER, WideBVH, collapse_to_wide
 from .fetch import FetchSources
 from ..memory import check_pack_memory, cwbvh8_bytes
+from ..parallel import over_rows
 from .instances import bvh_woop_ratio, instance_records, levels, two_level_depth
 from .woop import analytic_records, primitive_records
 
 WIDTH = 8
 MAX_LEAF = 3
+#: wide nodes per chunk of the slot assignment (on the cores: parallel.over_rows).
+SLOT_CHUNK = 1 << 14
 #: words (float4 = 4 words) per node.
 NODE_WORDS = 20
 #: the node group that starts a traversal: the root as the only "inner child hit".
@@ -94,33 +97,41 @@ def assign_slots(wide: WideBVH) -> np.ndarray:
 
     The paper's greedy assignment: repeatedly take the (child, slot) pair of lowest cost
     ``dot(child centroid - node centroid, slot direction)``; empty slots take the rest.
+    Nodes are independent: row chunks on the cores.
     """
     W = len(wide.child_kind)
-    filled = wide.child_kind > 0
-    centre = 0.5 * (wide.child_lo.astype(np.float64) + wide.child_hi)
-    node_centre = 0.5 * (wide.lo.astype(np.float64) + wide.hi)
-    cost = np.einsum("wcx,sx->wcs", centre - node_centre[:, None, :], octant_signs())
-    cost[~filled] = np.inf
     perm = np.full((W, WIDTH), -1, np.int64)
-    rows = np.arange(W)
-    flat = cost.reshape(W, -1)
-    for _ in range(WIDTH):
-        pair = flat.argmin(axis=1)
-        ok = np.isfinite(flat[rows, pair])
-        r, c, s = rows[ok], pair[ok] // WIDTH, pair[ok] % WIDTH
-        perm[r, s] = c
-        cost[r, c, :] = np.inf                      # the child and the slot are taken
-        cost[r, :, s] = np.inf
-    # Empty children fill the free slots, in ascending order both.
-    used = np.zeros((W, WIDTH), bool)
-    placed = perm >= 0
-    used[np.nonzero(placed)[0], perm[placed]] = True
-    unused = np.argsort(used, axis=1, kind="stable")
-    free = np.argsort(placed, axis=1, kind="stable")
-    n_free = (~placed).sum(axis=1)
-    for k in range(WIDTH):
-        r = np.flatnonzero(n_free > k)
-        perm[r, free[r, k]] = unused[r, k]
+    signs = octant_signs()
+
+    def rows(part):
+        filled = wide.child_kind[part] > 0
+        centre = 0.5 * (wide.child_lo[part].astype(np.float64) + wide.child_hi[part])
+        node_centre = 0.5 * (wide.lo[part].astype(np.float64) + wide.hi[part])
+        cost = np.einsum("wcx,sx->wcs", centre - node_centre[:, None, :], signs)
+        cost[~filled] = np.inf
+        p = perm[part]
+        n = len(p)
+        r_all = np.arange(n)
+        flat = cost.reshape(n, -1)
+        for _ in range(WIDTH):
+            pair = flat.argmin(axis=1)
+            ok = np.isfinite(flat[r_all, pair])
+            r, c, s = r_all[ok], pair[ok] // WIDTH, pair[ok] % WIDTH
+            p[r, s] = c
+            cost[r, c, :] = np.inf                  # the child and the slot are taken
+            cost[r, :, s] = np.inf
+        # Empty children fill the free slots, in ascending order both.
+        used = np.zeros((n, WIDTH), bool)
+        placed = p >= 0
+        used[np.nonzero(placed)[0], p[placed]] = True
+        unused = np.argsort(used, axis=1, kind="stable")
+        free = np.argsort(placed, axis=1, kind="stable")
+        n_free = (~placed).sum(axis=1)
+        for k in range(WIDTH):
+            r = np.flatnonzero(n_free > k)
+            p[r, free[r, k]] = unused[r, k]
+
+    over_rows(W, SLOT_CHUNK, rows)
     return perm
 
 

@@ -8,10 +8,9 @@ w0 = (row2.xyz, -row2.w), w1 = row0, w2 = row1.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
+
+from ..parallel import over_rows
 
 #: bit pattern of the float4.x that ends a leaf's triangle list (-0.0).
 TERMINATOR_BITS = 0x80000000
@@ -47,20 +46,14 @@ def face_records(vertices: np.ndarray, faces: np.ndarray, prims: np.ndarray, out
 
 
 def _in_chunks(m: int, corners, out=None):
-    """Records of m triangles, chunk by chunk on up to 8 threads; ``corners(part)`` gives a
-    chunk's (v0, v1, v2)."""
+    """Records of m triangles, chunk by chunk on the cores; ``corners(part)`` gives a chunk's
+    (v0, v1, v2)."""
     woop, verts = out if out is not None else (np.empty((m, 3, 4), np.float32), np.empty((m, 3, 4), np.float32))
 
-    def chunk(i):
-        part = slice(i, i + CHUNK)
+    def chunk(part):
         woop[part], verts[part] = triangle_records_of(*corners(part))
 
-    if m <= CHUNK:
-        chunk(0)
-        return woop, verts
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    with ThreadPoolExecutor(max_workers=min(8, cores)) as pool:
-        list(pool.map(chunk, range(0, m, CHUNK)))
+    over_rows(m, CHUNK, chunk)
     return woop, verts
 
 
