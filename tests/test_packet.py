@@ -96,27 +96,3 @@ def test_packets_refuse_analytic_primitives():
     o, d = rays(35, 64, v)
     with pytest.raises(ValueError, match="packet=4 traces triangle-only scenes; this one has analytic"):
         dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline:packet=4")
-
-
-@pytest.mark.parametrize("lanes", [63, 64, 1000, 4096 + 17])
-def test_lane_order_is_a_permutation_of_whole_groups(lanes):
-    """The LLVM launch order: a permutation of the lanes whose inverse undoes it, moving whole
-    groups of LANE_GROUP consecutive lanes (the tail group stays), spreading every contiguous
-    half of the launch over the whole range of packets."""
-    import drjit as dr
-    from travlab.drjit_kernels.backend import backend
-    from travlab.drjit_kernels.kernels.packet import LANE_GROUP, lane_order
-    order = lane_order(lanes)
-    groups = lanes // LANE_GROUP
-    if groups < 2:
-        assert order is None
-        return
-    i = dr.arange(backend().UInt32, lanes)
-    fwd, inv = order[0](i).numpy(), order[1](order[0](i)).numpy()
-    assert np.array_equal(np.sort(fwd), np.arange(lanes)) and np.array_equal(inv, np.arange(lanes))
-    g = fwd[:groups * LANE_GROUP].reshape(groups, LANE_GROUP)
-    assert (np.diff(g, axis=1) == 1).all() and (g[:, 0] % LANE_GROUP == 0).all()
-    assert np.array_equal(fwd[groups * LANE_GROUP:], np.arange(groups * LANE_GROUP, lanes))
-    if groups >= 8:
-        first_half = np.unique(g[:groups // 2, 0] // LANE_GROUP)
-        assert first_half.min() < groups // 4 and first_half.max() >= 3 * groups // 4

@@ -20,10 +20,7 @@ item rebound inside a conditional: Dr.Jit's symbolic ``if`` would apply it to ev
 
 from __future__ import annotations
 
-import math
-
 import drjit as dr
-import numpy as np
 
 from ..backend import backend
 from ..layout.fetch import fetch4
@@ -40,50 +37,18 @@ from .triangle import test_record
 #: the counters of a packet kernel (lane_state.COUNTERS plus the rays that hit each node).
 PACKET_COUNTERS = ("inner_nodes", "leaves", "triangle_tests", "iterations", "packet_rays")
 
-#: lanes that stay together in the LLVM launch order (lane_order): two 16-wide SIMD packets.
-LANE_GROUP = 32
-
-
-def lane_order(lanes: int):
-    """(packet of each launch lane, launch lane of each packet), UInt32 functions of lane ids,
-    or None. On LLVM, Dr.Jit splits a launch of up to 2 x 16384 lanes per core into one
-    contiguous block per core, so the image region with the most work decides the time of a
-    packet launch (a quarter or an eighth of the rays). Launch groups of LANE_GROUP lanes
-    therefore take the image's groups at a golden-ratio stride, so that any range of them
-    samples the whole image; the lanes of a group stay consecutive (their rays neighbours)."""
-    groups = lanes // LANE_GROUP
-    if backend().name != "llvm" or groups < 2:
-        return None
-    stride = max(1, round(groups * 0.6180339887))
-    while math.gcd(stride, groups) != 1:
-        stride += 1
-    t = backend()
-    to_packet_group = (np.arange(groups, dtype=np.int64) * stride % groups).astype(np.uint32)
-    to_launch_group = np.empty_like(to_packet_group)
-    to_launch_group[to_packet_group] = np.arange(groups, dtype=np.uint32)
-    fwd, inv = t.UInt32(to_packet_group), t.UInt32(to_launch_group)
-    full = dr.opaque(t.UInt32, groups * LANE_GROUP)
-
-    def through(table):
-        return lambda i: dr.select(i < full, dr.gather(t.UInt32, table, i // LANE_GROUP, i < full) * LANE_GROUP
-                                   + i % LANE_GROUP, i)
-    return through(fwd), through(inv)
-
 
 def packet_rays(rays, cfg):
-    """(lanes, ray, hitT, hitAddr, active): lane i holds rays p * K + j, j < K (K =
-    cfg.packet), of its packet p (p = i, or lane_order's), as K RayStates and their hitT,
-    hitAddr and active masks."""
+    """(lanes, ray, hitT, hitAddr, active): lane i holds rays i * K + j, j < K (K =
+    cfg.packet), as K RayStates and their hitT, hitAddr and active masks."""
     t = backend()
     K = cfg.packet
     n = dr.width(rays[3])
     lanes = (n + K - 1) // K
     lane = dr.arange(t.UInt32, lanes)
-    order = lane_order(lanes)
-    packet = order[0](lane) if order is not None else lane
     ray, hitT, hitAddr, active = [], [], [], []
     for j in range(K):
-        index = packet * K + j
+        index = lane * K + j
         r = RayState(**dict(zip(RayState.DRJIT_STRUCT, load_ray(rays, index, index < n, cfg.triangle_test))))
         ray.append(r)
         hitT.append(t.Float(r.tmax))
@@ -129,9 +94,6 @@ def packet_results(hitT, hitAddr, count, n: int, stats: bool):
     dr.eval(hitT, hitAddr, count)
     i = dr.arange(UInt32, n)
     owner, j = i // K, i % K
-    order = lane_order((n + K - 1) // K)
-    if order is not None:
-        owner = order[1](owner)
     outCount = None
     outT = dr.gather(t.Float, hitT[K - 1], owner)
     outAddr = dr.gather(Int32, hitAddr[K - 1], owner)
