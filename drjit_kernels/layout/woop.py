@@ -119,26 +119,22 @@ def primitive_records(vertices, faces, analytic, prims, analytic_offset: int = 0
     primitive's or instance's is a marker record (ANALYTIC_MARK, kind or INSTANCE, index): its
     analytic record is number ``analytic_offset + k`` of the scene's, an instance's its index."""
     prims = np.asarray(prims, np.int64)
-    m = int(np.shape(faces)[0])
+    faces = np.asarray(faces)
+    m = int(faces.shape[0])
     if not len(prims) or prims.max() < m:
-        return face_records(vertices, np.asarray(faces), prims, out)
-    v = np.asarray(vertices, np.float32)
-    n_analytic = len(analytic) if analytic is not None else 0
-    woop = np.zeros((len(prims), 3, 4), np.float32)
-    verts = np.zeros((len(prims), 3, 4), np.float32)
+        return face_records(vertices, faces, prims, out)
+    woop, verts = out if out is not None else (np.empty((len(prims), 3, 4), np.float32),
+                                               np.empty((len(prims), 3, 4), np.float32))
     tri = prims < m
-    f = np.asarray(faces, np.int64)[prims[tri]]
-    woop[tri], verts[tri] = triangle_records(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
-    if (~tri).any():
-        k = prims[~tri] - m
-        inst = k >= n_analytic
-        kind = np.where(inst, INSTANCE, analytic.kind[np.minimum(k, n_analytic - 1)] if n_analytic else 0)
-        index = np.where(inst, k - n_analytic, k + analytic_offset)
-        mark = np.stack([np.full(len(k), ANALYTIC_MARK), kind, index, np.zeros(len(k))], axis=1)
-        woop[~tri, 0] = verts[~tri, 0] = mark.astype(np.float32)
-    if out is not None:
-        out[0][...], out[1][...] = woop, verts
-        return out
+    woop[tri], verts[tri] = face_records(vertices, faces, prims[tri])
+    k = prims[~tri] - m
+    n_analytic = len(analytic) if analytic is not None else 0
+    inst = k >= n_analytic
+    kind = np.where(inst, INSTANCE, analytic.kind[np.minimum(k, n_analytic - 1)] if n_analytic else 0)
+    index = np.where(inst, k - n_analytic, k + analytic_offset)
+    mark = np.stack([np.full(len(k), ANALYTIC_MARK), kind, index, np.zeros(len(k))], axis=1)
+    woop[~tri] = verts[~tri] = 0.0
+    woop[~tri, 0] = verts[~tri, 0] = mark.astype(np.float32)
     return woop, verts
 
 
