@@ -29,7 +29,7 @@ that up (peak resident growth measured on LLVM for 4M rays: 80 B a ray, 97 with 
 
 Available memory: the host's is MemAvailable of /proc/meminfo, lowered to the room
 left under a cgroup memory limit; the CUDA device's is cuMemGetInfo's free memory
-(after flushing Dr.Jit's allocation cache when that is short). On the LLVM backend the
+(after handing Dr.Jit's allocation cache back to the driver when that is short). On the LLVM backend the
 "device" is the host. ``TRAVLAB_MEMORY_LIMIT`` (bytes, or with a unit: 512M, 2G, 1.5GiB)
 replaces every measured amount, to force the error in tests or to go past an estimate
 known to be pessimistic; ``off`` turns the checks off.
@@ -194,6 +194,18 @@ def device_available(backend: str | None = None):
     return _cuda_free(), "free memory of the CUDA device (cuMemGetInfo)"
 
 
+def release_cached_device_memory():
+    """Hand the blocks Dr.Jit keeps for reuse back to the CUDA driver, so that cuMemGetInfo
+    counts them as free. One flush is not enough: it frees the cache's blocks asynchronously,
+    and the driver sees them only after a sync and a second flush (measured on an H200 after a
+    20M-triangle dsbvh build: free 92.7 GiB after the flush, 138.8 after sync + flush;
+    results/cuda/memory_probe_hall20M.txt)."""
+    import drjit as dr
+    for _ in range(2):
+        dr.sync_thread()
+        dr.flush_malloc_cache()
+
+
 def _check(needed: int, where: str, what: str, advice, backend: str | None = None):
     """Raise InsufficientMemoryError unless ``needed`` bytes fit; ``advice`` is a sentence, or a
     function of the available bytes giving one."""
@@ -201,8 +213,7 @@ def _check(needed: int, where: str, what: str, advice, backend: str | None = Non
     if avail is None or needed <= avail:
         return
     if where == "device" and source.startswith("free memory"):
-        import drjit as dr
-        dr.flush_malloc_cache()                      # Dr.Jit keeps freed blocks for reuse
+        release_cached_device_memory()
         avail, source = device_available(backend)
         if avail is None or needed <= avail:
             return

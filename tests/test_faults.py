@@ -211,6 +211,28 @@ def test_pack_stops_before_an_upload_that_does_not_fit(monkeypatch):
     assert sum(accel.bytes.values()) + 16 * accel.n_slots == device   # the estimate is exact
 
 
+def test_device_check_counts_what_dr_jit_keeps_cached_as_free(monkeypatch):
+    """On CUDA a short device figure is measured again after Dr.Jit's cache is handed back
+    (a second 20M-triangle build was refused while 42 GiB sat in that cache); what is still
+    short after that is refused, with the figure measured after the release."""
+    monkeypatch.delenv(memory.ENV, raising=False)
+    released = []
+    monkeypatch.setattr(memory, "release_cached_device_memory", lambda: released.append(1))
+    monkeypatch.setattr(memory, "_cuda_free", lambda: (30 << 30) + (20 << 30) * len(released))
+    n = 20_000_000
+    assert memory.device_build_bytes(n, "dsbvh")[1] > 30 << 30
+    monkeypatch.setattr(memory, "host_available", lambda: (1 << 40, "test"))
+    memory.check_build_memory(n, "dsbvh", backend="cuda")
+    assert released == [1]
+    with pytest.raises(memory.InsufficientMemoryError, match=r"only 70\.0 GiB is available"):
+        memory.check_build_memory(2 * n, "dsbvh", backend="cuda")
+    assert released == [1, 1]
+
+
+def test_releasing_cached_memory_runs_on_llvm():
+    memory.release_cached_device_memory()
+
+
 def test_trace_memory_check(monkeypatch):
     monkeypatch.setenv(memory.ENV, "100M")
     memory.check_trace_memory(10 ** 5)

@@ -71,3 +71,37 @@ def test_cuda_hits_equal_brute_force_and_llvm_hits(tmp_path):
         if "llvm_ad_rgb" in results:
             a, b = results["llvm_ad_rgb"][spec + "/tri"], cuda[spec + "/tri"]
             assert np.mean(a == b) >= 0.9999, (spec, np.mean(a == b))
+
+
+RELEASE = textwrap.dedent("""
+    import numpy as np
+    import mitsuba as mi
+    mi.set_variant("cuda_ad_rgb")
+    import drjit as dr
+    from travlab import drjit_kernels as dk
+    from travlab.drjit_kernels import memory
+    from checks import soup
+    v, f = soup(5, m=400_000)
+    memory.release_cached_device_memory()
+    before = memory._cuda_free()
+    bvh = dk.build(v, f, builder="dsbvh", cache=False)
+    held = before - memory._cuda_free()
+    memory.release_cached_device_memory()
+    print(before, held, before - memory._cuda_free())
+""")
+
+
+@pytest.mark.gpu
+def test_released_device_memory_is_free_again():
+    \"\"\"After a device build, release_cached_device_memory() hands back what Dr.Jit's cache
+    kept: cuMemGetInfo is back to within 64 MiB of its figure before the build (one flush
+    alone left 42 GiB of a 20M-triangle build counted as used; memory._check depends on it).\"\"\"
+    if not _available("cuda_ad_rgb"):
+        pytest.skip("no CUDA device with Mitsuba's cuda_ad_rgb variant here (run on a GPU machine)")
+    env_path = os.pathsep.join(p for p in (str(REPO / "src"), str(REPO), str(REPO / "tests"),
+                                           os.environ.get("PYTHONPATH", "")) if p)
+    r = subprocess.run([sys.executable, "-c", RELEASE], check=True, timeout=600, capture_output=True,
+                       text=True, env={**os.environ, "PYTHONPATH": env_path})
+    before, held, after = map(int, r.stdout.split()[-3:])
+    assert held > 64 << 20, (before, held)                        # the build did keep memory
+    assert after <= 64 << 20, (before, held, after)
