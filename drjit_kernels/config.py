@@ -54,9 +54,6 @@ class TraversalConfig:
     packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(while_while, either layout)")
-    packet_cull: str = flag("rays", ("rays", "frustum"), doc="packets on cwbvh8: a node's children "
-                            "kept where any ray's own box test hits them, or by one test against "
-                            "the pyramid of a packet whose rays share an origin (camera rays)")
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -93,10 +90,6 @@ class TraversalConfig:
                              "postpone=0, persistent=false (one stack and one node fetch per packet "
                              f"of rays, on either layout); use packet=1 with loop={self.loop!r}, "
                              f"postpone={self.postpone}, persistent={str(self.persistent).lower()}")
-        if self.packet_cull != "rays" and (self.packet == 1 or self.layout != "cwbvh8"):
-            raise ValueError(f"TraversalConfig.packet_cull={self.packet_cull!r} culls the nodes of a packet "
-                             f"on layout='cwbvh8' (packet > 1); with packet={self.packet}, "
-                             f"layout={self.layout!r} use packet_cull='rays'")
         if not (isinstance(self.stack_size, int) and not isinstance(self.stack_size, bool)
                 and 2 <= self.stack_size <= 1024):
             raise ValueError(f"TraversalConfig.stack_size={self.stack_size!r} is invalid; "

@@ -26,7 +26,6 @@ from .inputs import kernel_inputs
 from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, pop, ray_octant_inverse, \
     visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
-from .packet_frustum import frustum_child_hits, frustum_far, packet_frustum
 from .syntax import syntax
 
 
@@ -36,42 +35,6 @@ def packet_octant_inverse(ray, active):
     for r, a in zip(reversed(ray[:-1]), reversed(active[:-1])):
         octinv = dr.select(a, ray_octant_inverse(r.idir), octinv)
     return octinv
-
-
-def rays_child_hits(words, ray, active, hitT, octinv, cfg, stats: bool):
-    """(hitmask, leafMask, rays_in): the union of the active rays' own child hits at the node
-    of ``words``; with ``stats``, the hit leaf children as a mask and the active rays that hit
-    a child, else (hitmask, None, None)."""
-    UInt32 = backend().UInt32
-    lanes = dr.width(octinv)
-    hitmask = dr.zeros(UInt32, lanes)
-    leafMask = dr.zeros(UInt32, lanes) if stats else None
-    rays_in = dr.zeros(UInt32, lanes) if stats else None
-    for j in range(len(ray)):
-        node = decode_for_ray(words, ray[j].idir, ray[j].ood)
-        m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
-        hitmask |= m
-        if stats:
-            leafMask |= lh
-            rays_in += dr.select(m != 0, 1, 0)
-    return hitmask, leafMask, rays_in
-
-
-@syntax
-def packet_child_hits(words, ray, active, hitT, octinv, fr, cfg, stats: bool):
-    """rays_child_hits, or where the lane's packet has a pyramid (``fr``, cfg.packet_cull =
-    'frustum'), its one test per child; rays_in still counts the rays' own hits."""
-    if fr is None:
-        hitmask, leafMask, rays_in = rays_child_hits(words, ray, active, hitT, octinv, cfg, stats)
-    else:
-        if fr.valid:
-            hitmask, leafMask = frustum_child_hits(words, fr, frustum_far(fr, hitT, active), octinv, stats)
-            rays_in = None
-            if stats:
-                _, _, rays_in = rays_child_hits(words, ray, active, hitT, octinv, cfg, stats)
-        else:
-            hitmask, leafMask, rays_in = rays_child_hits(words, ray, active, hitT, octinv, cfg, stats)
-    return hitmask, leafMask, rays_in
 
 
 @syntax
@@ -86,7 +49,6 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     anyActive = any_of(active)
 
     octinv = packet_octant_inverse(ray, active)
-    fr = packet_frustum(ray, active) if cfg.packet_cull == "frustum" else None
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
     nodeBase = dr.zeros(UInt32, lanes)
@@ -101,7 +63,16 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if nodeBits > NO_INNER:
             nodeIdx, nodeBits, stackPtr = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr)
             words = fetch_wide_words(nodes, nodeIdx)
-            hitmask, leafMask, rays_in = packet_child_hits(words, ray, active, hitT, octinv, fr, cfg, stats)
+            hitmask = dr.zeros(UInt32, lanes)
+            leafMask = dr.zeros(UInt32, lanes)
+            rays_in = dr.zeros(UInt32, lanes)
+            for j in range(K):
+                node = decode_for_ray(words, ray[j].idir, ray[j].ood)
+                m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
+                hitmask |= m
+                if stats:
+                    leafMask |= lh
+                    rays_in += dr.select(m != 0, 1, 0)
             nodeBase = words.childBase
             nodeBits = (hitmask & 0xFF000000) | words.imask
             triBase = words.triBase
