@@ -93,9 +93,9 @@ RELEASE = textwrap.dedent("""
 
 @pytest.mark.gpu
 def test_released_device_memory_is_free_again():
-    \"\"\"After a device build, release_cached_device_memory() hands back what Dr.Jit's cache
+    """After a device build, release_cached_device_memory() hands back what Dr.Jit's cache
     kept: cuMemGetInfo is back to within 64 MiB of its figure before the build (one flush
-    alone left 42 GiB of a 20M-triangle build counted as used; memory._check depends on it).\"\"\"
+    alone left 42 GiB of a 20M-triangle build counted as used; memory._check depends on it)."""
     if not _available("cuda_ad_rgb"):
         pytest.skip("no CUDA device with Mitsuba's cuda_ad_rgb variant here (run on a GPU machine)")
     env_path = os.pathsep.join(p for p in (str(REPO / "src"), str(REPO), str(REPO / "tests"),
