@@ -128,14 +128,22 @@ PRESETS = {
 }
 
 
-def resolve_config(spec="baseline", **overrides) -> TraversalConfig:
+def resolve_config(spec="baseline", ray_type: str | None = None, **overrides) -> TraversalConfig:
     """A TraversalConfig from a preset name (or a TraversalConfig) plus flag overrides.
-    ``auto`` is the tuned configuration of the active backend and device (tuning.py)."""
+    ``auto`` is the tuned configuration of the active backend and device (tuning.py), for
+    ``ray_type`` ('primary', 'ao', 'diffuse') that ray type's where it has its own."""
     if isinstance(spec, TraversalConfig):
         base = spec
     elif spec == "auto":
         from .tuning import auto_flags
-        base = TraversalConfig(**auto_flags()[0])
+        base = TraversalConfig(**auto_flags(ray_type=ray_type)[0])
+        if ray_type is not None and overrides:
+            # The ray type's own flags give way to flags given with them (auto:loop=if_if
+            # on camera rays is the per-ray if-if kernel, not an invalid packet one).
+            try:
+                return base.replace(**overrides)
+            except ValueError:
+                return resolve_config("auto", None, **overrides)
     else:
         if spec not in PRESETS:
             raise ValueError(f"unknown traversal preset {spec!r}; valid presets: "
@@ -170,8 +178,9 @@ def parse_value(name: str, text: str):
     return lowered
 
 
-def parse_config_spec(spec: str, **overrides) -> TraversalConfig:
-    """``PRESET[:flag=value...]``, e.g. ``kepler:postpone=0:int_minmax=false``."""
+def parse_config_spec(spec: str, ray_type: str | None = None, **overrides) -> TraversalConfig:
+    """``PRESET[:flag=value...]``, e.g. ``kepler:postpone=0:int_minmax=false``; ``auto`` for
+    ``ray_type`` as resolve_config."""
     preset, *changes = spec.split(":")
     flags = dict(overrides)
     for change in changes:
@@ -179,7 +188,7 @@ def parse_config_spec(spec: str, **overrides) -> TraversalConfig:
             raise ValueError(f"config {spec!r}: expected flag=value after ':', got {change!r}")
         k, v = change.split("=", 1)
         flags[k.strip()] = parse_value(k.strip(), v)
-    return resolve_config(preset.strip() or "baseline", **flags)
+    return resolve_config(preset.strip() or "baseline", ray_type, **flags)
 
 
 def ablation_specs(base: str = "kepler") -> list[str]:

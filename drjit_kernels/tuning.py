@@ -1,9 +1,11 @@
 """Stored tuning results: the best TraversalConfig measured by ``travlab tune`` per
-backend and device, which the ``auto`` preset uses.
+backend and device, which the ``auto`` preset uses, and per ray type the flags that beat it
+on that ray type alone (packets for camera rays on the CPU).
 
 Stored in ``$TRAVLAB_CACHE/tuning.json`` (default ``~/.cache/travlab/tuning.json``), one
-entry per "backend | device name". Without an entry, ``auto`` is the documented default
-for the backend (DEFAULT_AUTO).
+entry per "backend | device name": ``flags``, and ``per_ray_type`` {ray type: flags laid
+over them}. Without an entry, ``auto`` is the documented default for the backend
+(DEFAULT_AUTO, DEFAULT_AUTO_PER_RAY_TYPE).
 """
 
 from __future__ import annotations
@@ -27,6 +29,20 @@ DEFAULT_AUTO = {
 }
 
 
+#: the ray types ``auto`` may be resolved for (the benchmark's and the integrator's).
+RAY_TYPES = ("primary", "ao", "diffuse")
+
+#: ``auto``'s flags for one ray type, laid over DEFAULT_AUTO. LLVM camera rays: packets of 4
+#: on the 8-wide layout, 1.2-1.4x its per-ray kernel on both benchmark scenes on every CPU
+#: measured (results/llvm/isa_avx2_trees.json, AVX2; packets_camera.json and isa_avx2.json,
+#: AVX-512), while AO and diffuse rays lose with packets (0.5-0.9x) and stay per ray. CUDA:
+#: per-ray traversal beats packets on every ray type (results/cuda/packets.json).
+DEFAULT_AUTO_PER_RAY_TYPE = {
+    "llvm": {"primary": {"packet": 4}},
+    "cuda": {},
+}
+
+
 def tuning_file() -> Path:
     root = os.environ.get("TRAVLAB_CACHE")
     return (Path(root) if root else Path.home() / ".cache" / "travlab") / "tuning.json"
@@ -46,20 +62,31 @@ def load_all() -> dict:
         return {}
 
 
-def auto_flags(backend_name: str | None = None) -> tuple[dict, str]:
-    """(flags, source) of the ``auto`` preset on this backend and device."""
+def auto_flags(backend_name: str | None = None, ray_type: str | None = None) -> tuple[dict, str]:
+    """(flags, source) of the ``auto`` preset on this backend and device; for a
+    ``ray_type`` (one of RAY_TYPES), with that ray type's flags laid over them."""
+    if ray_type is not None and ray_type not in RAY_TYPES:
+        raise ValueError(f"auto: unknown ray type {ray_type!r}; valid ray types: {', '.join(RAY_TYPES)}")
     name = backend_name or backend().name
     entry = load_all().get(device_key(name))
     if isinstance(entry, dict) and isinstance(entry.get("flags"), dict):
-        return dict(entry["flags"]), f"tuned ({tuning_file()})"
-    return dict(DEFAULT_AUTO[name]), "default"
+        flags, source = dict(entry["flags"]), f"tuned ({tuning_file()})"
+        per_ray = entry.get("per_ray_type") if isinstance(entry.get("per_ray_type"), dict) else {}
+    else:
+        flags, source = dict(DEFAULT_AUTO[name]), "default"
+        per_ray = DEFAULT_AUTO_PER_RAY_TYPE[name]
+    extra = per_ray.get(ray_type) if ray_type is not None else None
+    if isinstance(extra, dict):
+        flags.update(extra)
+    return flags, source
 
 
-def store(flags: dict, result: dict, backend_name: str | None = None) -> Path:
-    """Record ``flags`` as the tuned configuration of this backend and device (atomic write)."""
+def store(flags: dict, result: dict, backend_name: str | None = None, per_ray_type: dict | None = None) -> Path:
+    """Record ``flags`` as the tuned configuration of this backend and device, and
+    ``per_ray_type`` {ray type: flags laid over them} (atomic write)."""
     path = tuning_file()
     data = load_all()
-    data[device_key(backend_name)] = {"flags": flags, **result}
+    data[device_key(backend_name)] = {"flags": flags, "per_ray_type": per_ray_type or {}, **result}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tuning.", suffix=".tmp")
     with os.fdopen(fd, "w") as f:

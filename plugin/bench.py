@@ -20,6 +20,7 @@ from travlab.drjit_kernels.layout.instances import bvh_woop_ratio
 from travlab.drjit_kernels.memory import check_trace_memory
 from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
 from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
+from travlab.drjit_kernels.tuning import RAY_TYPES
 
 from .compare import Agreement
 from .intersectors import MitsubaIntersector, TravlabIntersector
@@ -28,7 +29,6 @@ from .primary_rays import film_resolution, primary_rays
 from .scene_triangles import load_scene
 from .timing import kernel_ms, median_ms
 
-RAY_TYPES = ("primary", "ao", "diffuse")
 #: Mitsuba's default ray length, used for "unbounded" diffuse rays by both intersectors.
 UNBOUNDED = 3.4028234663852886e38
 
@@ -216,7 +216,6 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
     measured, so that an interrupted run keeps the ones done."""
     progress = progress or _NullProgress()
     configs = [(spec, parse_config_spec(spec, **opts.overrides)) for spec in opts.configs]
-    cfgs = dict(configs)
     setup = prepare_scene(ref, opts, progress)
     data, sets, ao_radius = setup.data, setup.sets, setup.ao_radius
 
@@ -230,6 +229,8 @@ def bench_scene(ref, opts: BenchOptions, progress=None, rows=None) -> list[dict]
               "resolution": list(setup.resolution),
               "skipped_shapes": data.soup.skipped, "nonfinite_shapes": data.soup.nonfinite}
     for ray_type in opts.ray_types:
+        # ``auto`` resolves per ray type (camera rays may take packets where others do not).
+        cfgs = {spec: parse_config_spec(spec, ray_type, **opts.overrides) for spec in opts.configs}
         batches = sets[ray_type]
         n_rays = sum(len(b) for b in batches)
         any_hit = ray_type == "ao"

@@ -174,16 +174,19 @@ def cmd_tune(args, console):
     refs = [resolve(s) for s in (args.scenes or [DEFAULT_SCENE])]
     started = _dt.datetime.now(_dt.timezone.utc)
     with BenchProgress(console) as progress:
-        flags, best, rows, path = run_tune(refs, opts, variant, progress,
-                                           log=lambda m: console.print(m, highlight=False))
+        flags, best, rows, path, per_ray_type = run_tune(refs, opts, variant, progress,
+                                                         log=lambda m: console.print(m, highlight=False))
     from travlab.drjit_kernels import TraversalConfig
     changed = {k: v for k, v in flags.items() if v != getattr(TraversalConfig(), k)}
+    own = "".join(f"; {rt} rays: " + ", ".join(f"{k}={v}" for k, v in extra.items())
+                  for rt, extra in per_ray_type.items())
     console.print(f"best: baseline{''.join(f':{k}={v}' for k, v in changed.items())} "
-                  f"({best:.2f} MRays/s geometric mean); stored for 'auto' in {path}")
+                  f"({best:.2f} MRays/s geometric mean){own}; stored for 'auto' in {path}")
     if args.json:
         from travlab.plugin.atomic_file import write_json
         doc = result_document(rows, variant, opts, started)
         doc["tuned_flags"] = flags
+        doc["tuned_per_ray_type"] = per_ray_type
         write_json(args.json, doc)
         console.print(f"wrote {args.json}")
     return 0

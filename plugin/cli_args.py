@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-RAY_TYPES = ("primary", "ao", "diffuse")
+from travlab.drjit_kernels.tuning import RAY_TYPES
 
 
 def resolution(text: str):

@@ -48,13 +48,13 @@ from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, TraversalConf
 from travlab.drjit_kernels.rays.morton import morton_pixel_order
 from travlab.drjit_kernels.rays.device import gathered_rays, sorted_batches_device
 from travlab.drjit_kernels.rays.secondary import BATCH_SIZE, DEFAULT_AO_FRACTION
+from travlab.drjit_kernels.tuning import RAY_TYPES
 
 from .intersectors import MitsubaIntersector, TravlabIntersector
 from .pipeline import prepared_scene
 from .primary_rays import camera_rays
 
 NAME = "traversal"
-RAY_TYPES = ("primary", "ao", "diffuse")
 AOVS = ("t", "triangle_id")
 STATS_AOVS = ("inner_nodes", "leaves", "triangle_tests", "iterations")
 #: Mitsuba's default ray length, the "unbounded" length of diffuse rays for both intersectors.
@@ -156,6 +156,9 @@ def parse_properties(props) -> dict:
     except ValueError as e:
         raise ValueError(f"{NAME} integrator: traversal flag properties "
                          f"({', '.join(f'{k}={v!r}' for k, v in flags.items())}): {e}") from None
+    # ``auto`` resolves per ray type: the camera rays and the secondary rays may differ.
+    out["configs"] = {ray_type: parse_config_spec(given.get("config", PROPERTIES["config"][1]), ray_type, **flags)
+                      for ray_type in RAY_TYPES}
     out["config_name"] = given.get("config", PROPERTIES["config"][1])
     out["flags"] = flags
     out["given"] = given
@@ -221,6 +224,9 @@ def _make_class():
             opts = parse_properties(props)
             self.rays = opts["rays"]
             self.config = opts["config"]
+            #: the configuration each ray type runs ("primary", "ao", "diffuse"): ``auto``'s
+            #: may differ per ray type (tuning.DEFAULT_AUTO_PER_RAY_TYPE).
+            self.configs = opts["configs"]
             self.config_name = opts["config_name"]
             self.flags = opts["flags"]
             self.ao_radius = opts["ao_radius"]
@@ -290,7 +296,12 @@ def _make_class():
             progress = self.progress or _NoProgress()
             data = prepared_scene(scene, builder=self.builder, skip_unsupported=self.skip_unsupported,
                                   drop_nonfinite=self.drop_nonfinite, progress=progress)
-            inter = MitsubaIntersector(data) if self.reference else TravlabIntersector(data, self.config)
+            if self.reference:
+                inter = inter2 = MitsubaIntersector(data)
+            else:
+                inter = TravlabIntersector(data, self.configs["primary"])
+                second = self.configs[self.rays]
+                inter2 = inter if second == self.configs["primary"] else TravlabIntersector(data, second)
             film = sensor.film()
             w, h = (int(x) for x in film.crop_size())
             npx = w * h
@@ -338,10 +349,10 @@ def _make_class():
                     idx = sorted_batches_device(so, sd, *data.box, batch_size=n_rays, sort=self.sort)[0]
                     owner = order[sel[src.numpy()[idx.numpy()]]]
                     if self.rays == "ao":
-                        blocked, st2 = _occluded(inter, gathered_rays(so, sd, idx, 0.0, ao_radius), self.stats)
+                        blocked, st2 = _occluded(inter2, gathered_rays(so, sd, idx, 0.0, ao_radius), self.stats)
                         free = ~blocked
                     else:
-                        hit2, t2, _, st2 = _closest(inter, gathered_rays(so, sd, idx, 0.0, UNBOUNDED), self.stats)
+                        hit2, t2, _, st2 = _closest(inter2, gathered_rays(so, sd, idx, 0.0, UNBOUNDED), self.stats)
                         free = np.where(hit2, -np.expm1(-np.where(hit2, t2, 0.0) / ao_radius), 1.0)
                     value += np.bincount(owner, weights=free, minlength=npx) / self.samples
                     for k, a in (st2 or {}).items():

@@ -5,7 +5,11 @@ Coordinate descent from ``baseline``: for each flag in turn, every value it can 
 the others fixed is timed on the given scenes and ray types, and the fastest is kept when it
 beats the current configuration, timed in the same step, by more than 1%; passes repeat until
 nothing changes. The score is the geometric mean of MRays/s over all
-(scene, ray type) pairs, so no single ray type dominates.
+(scene, ray type) pairs, so no single ray type dominates. Then, per ray type, every packet
+size on top of that configuration is timed on that ray type alone, and one that beats the
+configuration's own by more than 1% in the same step is stored for that ray type
+(tuning.py's ``per_ray_type``): on the CPU camera rays gain from packets that AO and
+diffuse rays lose with.
 """
 
 from __future__ import annotations
@@ -66,11 +70,40 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
     return best, best_score, all_rows
 
 
+def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
+    """({ray type: flags laid over ``best``}, the rows measured): the packet size that beats
+    ``best``'s own on one ray type alone by more than 1%, timed in one step."""
+    candidates = []
+    for value in CHOICES["packet"]:
+        trial = {**best, "packet": value}
+        try:
+            TraversalConfig(**trial)
+        except ValueError:
+            continue
+        candidates.append((_spec(trial), trial))
+    if len(candidates) < 2:
+        return {}, []
+    opts.configs = tuple(dict.fromkeys(spec for spec, _ in candidates))
+    rows = [r for ref in refs for r in bench_scene(ref, opts, progress)]
+    current = _spec(best)
+    per_ray_type = {}
+    for ray_type in opts.ray_types:
+        mine = [r for r in rows if r["ray_type"] == ray_type]
+        scored = sorted(((score(mine, spec), spec, trial) for spec, trial in candidates), key=lambda x: -x[0])
+        log(f"{ray_type} rays, packet: " + ", ".join(f"packet={trial['packet']} {s:.2f}" for s, _, trial in scored))
+        top_score, top_spec, top = scored[0]
+        if top_spec != current and top_score > score(mine, current) * 1.01:
+            per_ray_type[ray_type] = {"packet": top["packet"]}
+    return per_ray_type, rows
+
+
 def run_tune(refs, opts, variant, progress=None, log=print):
+    """(flags, score, rows, stored file, per-ray-type flags) of a full tuning run."""
     best, best_score, rows = tune(refs, opts, progress, log=log)
+    per_ray_type, more = tune_per_ray_type(refs, opts, best, progress, log=log)
     flags = TraversalConfig(**best).flags()
     path = store(flags, {"score_mrays_per_s_geomean": best_score, "variant": variant,
                          "scenes": [r.name for r in refs], "ray_types": list(opts.ray_types),
                          "resolution": list(opts.resolution) if opts.resolution else None,
-                         "spp2": opts.spp2})
-    return flags, best_score, rows, path
+                         "spp2": opts.spp2}, per_ray_type=per_ray_type)
+    return flags, best_score, rows + more, path, per_ray_type

@@ -1,0 +1,85 @@
+"""``auto`` per ray type (tuning.DEFAULT_AUTO_PER_RAY_TYPE, a tuned entry's ``per_ray_type``):
+camera rays on LLVM take packets of 4 on the 8-wide layout, AO and diffuse rays per-ray
+traversal; flags given with ``auto`` win over the ray type's own; the benchmark, the
+integrator and ``travlab tune`` resolve it per ray type."""
+
+from __future__ import annotations
+
+import json
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+mi.set_variant("llvm_ad_rgb")
+
+from travlab import plugin  # noqa: E402,F401  (registers the integrator)
+from travlab.drjit_kernels import tuning  # noqa: E402
+from travlab.drjit_kernels.config import TraversalConfig, parse_config_spec  # noqa: E402
+from travlab.plugin.cli import main  # noqa: E402
+
+
+@pytest.fixture
+def fresh_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAVLAB_CACHE", str(tmp_path))
+    return tmp_path
+
+
+def test_default_auto_per_ray_type(fresh_cache):
+    base = parse_config_spec("auto")
+    assert base.layout == "cwbvh8" and base.int_minmax and base.packet == 1
+    assert parse_config_spec("auto", "primary") == base.replace(packet=4)
+    assert parse_config_spec("auto", "ao") == base == parse_config_spec("auto", "diffuse")
+    assert tuning.auto_flags("cuda", "primary") == tuning.auto_flags("cuda")    # per ray on the GPU
+
+
+def test_flags_given_with_auto_win(fresh_cache):
+    assert parse_config_spec("auto:packet=8", "primary").packet == 8
+    assert parse_config_spec("auto:packet=1", "primary").packet == 1
+    cfg = parse_config_spec("auto:loop=if_if", "primary")         # packets need while_while
+    assert cfg.loop == "if_if" and cfg.packet == 1 and cfg.layout == "cwbvh8"
+    with pytest.raises(ValueError, match="unknown ray type 'camera'; valid ray types: primary, ao, diffuse"):
+        parse_config_spec("auto", "camera")
+    assert parse_config_spec("kepler", "primary") == parse_config_spec("kepler")  # presets do not change
+
+
+def test_tuned_entry_per_ray_type(fresh_cache):
+    tuning.store({"loop": "if_if"}, {"score_mrays_per_s_geomean": 1.0}, "llvm")
+    assert parse_config_spec("auto", "primary") == TraversalConfig(loop="if_if")   # tuned: no default overlay
+    tuning.store({"layout": "cwbvh8"}, {}, "llvm", per_ray_type={"primary": {"packet": 8}, "ao": {"packet": 4}})
+    assert parse_config_spec("auto", "primary") == TraversalConfig(layout="cwbvh8", packet=8)
+    assert parse_config_spec("auto", "ao").packet == 4 and parse_config_spec("auto", "diffuse").packet == 1
+    assert json.loads(tuning.tuning_file().read_text())[tuning.device_key("llvm")]["per_ray_type"]["ao"] == {"packet": 4}
+
+
+def test_bench_rows_resolve_auto_per_ray_type(fresh_cache, tmp_path):
+    out = tmp_path / "b.json"
+    assert main(["bench", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+                 "--configs", "auto", "--json", str(out)]) == 0
+    rows = {r["ray_type"]: r for r in json.loads(out.read_text())["runs"]}
+    assert rows["primary"]["flags"]["packet"] == 4 and rows["ao"]["flags"]["packet"] == 1
+    assert rows["diffuse"]["flags"]["packet"] == 1 and rows["primary"]["flags"]["layout"] == "cwbvh8"
+    assert all(r["hit_agreement"] >= 0.999 for r in rows.values())
+
+
+def test_integrator_traces_camera_rays_with_their_own_auto(fresh_cache):
+    from test_integrator import render, small_scene
+    scene = small_scene()
+    img, integ = render(scene, rays="ao", samples=4, ao_radius=1.0, config="auto")
+    assert integ.configs["primary"].packet == 4 and integ.configs["ao"].packet == 1
+    per_ray, _ = render(scene, rays="ao", samples=4, ao_radius=1.0, config="auto", packet=1)
+    assert np.array_equal(img, per_ray)                         # packets hit what each ray hits
+
+
+@pytest.mark.slow
+def test_tune_stores_what_wins_per_ray_type(fresh_cache, tmp_path):
+    out = tmp_path / "tune.json"
+    assert main(["tune", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
+                 "--rays", "primary,ao", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    per = doc["tuned_per_ray_type"]
+    assert set(per) <= {"primary", "ao"} and all(set(v) == {"packet"} for v in per.values())
+    assert any(r["config"].endswith("packet=4") or "packet=4" in r["config"] for r in doc["runs"])
+    for ray_type in ("primary", "ao"):
+        flags = {**doc["tuned_flags"], **per.get(ray_type, {})}
+        assert parse_config_spec("auto", ray_type) == TraversalConfig(**flags)
