@@ -193,19 +193,22 @@ def parse_config_spec(spec: str, ray_type: str | None = None, **overrides) -> Tr
 
 def ablation_specs(base: str = "kepler") -> list[str]:
     """``base`` and each single-flag change of it that forms a valid config: the rows of
-    a Table 2 for today's hardware."""
-    cfg = resolve_config(base)
+    a Table 2 for today's hardware. For ``auto``, the changes of its configuration of any
+    ray type (camera rays' packets differ), so that each ray type has its single-flag rows."""
+    from .tuning import RAY_TYPES
+    cfgs = [resolve_config(base, ray_type) for ray_type in (RAY_TYPES if base == "auto" else (None,))]
     specs = [base]
-    for name, values in CHOICES.items():
-        for value in values:
-            if value == getattr(cfg, name):
-                continue
-            try:
-                cfg.replace(**{name: value})
-            except ValueError:
-                continue
-            specs.append(f"{base}:{name}={str(value).lower()}")
-    for size in (32, 128):
-        if size != cfg.stack_size:
-            specs.append(f"{base}:stack_size={size}")
-    return specs
+    for cfg in cfgs:
+        for name, values in CHOICES.items():
+            for value in values:
+                if value == getattr(cfg, name):
+                    continue
+                try:
+                    cfg.replace(**{name: value})
+                except ValueError:
+                    continue
+                specs.append(f"{base}:{name}={str(value).lower()}")
+        for size in (32, 128):
+            if size != cfg.stack_size:
+                specs.append(f"{base}:stack_size={size}")
+    return list(dict.fromkeys(specs))

@@ -83,3 +83,14 @@ def test_tune_stores_what_wins_per_ray_type(fresh_cache, tmp_path):
     for ray_type in ("primary", "ao"):
         flags = {**doc["tuned_flags"], **per.get(ray_type, {})}
         assert parse_config_spec("auto", ray_type) == TraversalConfig(**flags)
+
+
+def test_ablation_of_auto_has_each_ray_types_single_flag_rows(fresh_cache):
+    from travlab.drjit_kernels.config import ablation_specs
+    specs = ablation_specs("auto")
+    assert specs[0] == "auto" and len(specs) == len(set(specs))
+    assert "auto:packet=1" in specs and "auto:packet=4" in specs      # camera rays' and the others' change
+    assert parse_config_spec("auto:packet=1", "primary") == parse_config_spec("auto", "ao")
+    for spec in specs:
+        for ray_type in tuning.RAY_TYPES:
+            parse_config_spec(spec, ray_type)                          # every row valid for every ray type
