@@ -4,6 +4,8 @@ options and cache, and agreement with Mitsuba on a benchmark scene."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -110,19 +112,60 @@ def test_leaf_size_limit_device(builder, max_leaf_size):
     assert bvh.count.max() == max_leaf_size if max_leaf_size <= 2 else bvh.count.max() > 2
 
 
+def _size_literals(kernels, n: int) -> set:
+    """The integer literals in ``kernels``' IR that equal a count derived from ``n`` triangles."""
+    sizes = {n - 1, n, n + 1, 2 * n - 2, 2 * n - 1, 2 * n, 3 * n - 3, 3 * n - 1, 3 * n}
+    found = set()
+    for k in kernels:
+        found |= {int(x) for x in re.findall(r"\bi(?:32|64) (-?\d+)\b", k["ir"].getvalue())} & sizes
+    return found
+
+
+def _fresh_size(rng) -> int:
+    """A triangle count in [1500, 3000) none of whose derived counts is near a power of two
+    (which a kernel may hold as a constant for other reasons)."""
+    while True:
+        n = int(rng.integers(1500, 3000))
+        if all(min(abs(m - (1 << b)) for b in range(10, 15)) > 4 for m in (n, 2 * n, 3 * n)):
+            return n
+
+
 @pytest.mark.parametrize("builder", ("ploc", "dsbvh+treelet") + tuple(combined(("lbvh+treelet", "ploc+split"))))
-def test_a_new_scene_compiles_no_new_kernel(builder):
+def test_a_new_scene_compiles_no_kernel_with_its_size(builder):
     """The device builders pass the counts that change with the scene and the iteration as
-    opaque values: a second scene of another size runs the kernels the first compiled (a count
-    as a literal makes a new kernel to compile on every scene and iteration). Fresh sizes each
-    run, so that Dr.Jit's disk cache of an earlier run cannot hide one."""
+    opaque values: no kernel that builds a second scene holds a count of its triangles as a
+    literal, and the second scene compiles at most a few kernels the first did not (a count
+    per iteration as a literal would compile one for every level). Not none: Dr.Jit
+    specialises a kernel where one of its arrays has a single entry (a level of one node)
+    and fuses differently where a code path differs, which scenes do at different levels
+    (0-5 new kernels measured on an empty kernel cache). Fresh sizes each run, so that Dr.Jit's
+    disk cache of an earlier run cannot hide a new kernel."""
     import drjit as dr
-    n1, n2 = (int(x) for x in np.random.default_rng().choice(np.arange(1500, 3000), 2, replace=False))
+    rng = np.random.default_rng()
+    n1 = _fresh_size(rng)
+    n2 = _fresh_size(rng)
+    while n2 == n1:
+        n2 = _fresh_size(rng)
     dk.build(*with_huge_triangles(*random_soup(n1, seed=1)), builder=builder, cache=False)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
-        dk.build(*with_huge_triangles(*random_soup(n2, seed=2)), builder=builder, cache=False)
-        compiled = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT and not k["cache_hit"]]
-    assert not compiled, f"{len(compiled)} kernels compiled for a scene of {n2} triangles after one of {n1}"
+        v, f = with_huge_triangles(*random_soup(n2, seed=2))
+        dk.build(v, f, builder=builder, cache=False)
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    assert not _size_literals(kernels, len(f)), f"kernels hold counts of {len(f)} triangles as literals"
+    compiled = [k for k in kernels if not k["cache_hit"]]
+    assert len(compiled) <= 8, f"{len(compiled)} kernels compiled for a scene of {n2} triangles after one of {n1}"
+
+
+def test_size_literals_are_found():
+    """The literal search above finds a count held as a literal (here a kernel made with one)."""
+    import drjit as dr
+    from travlab.drjit_kernels.backend import backend
+    t = backend()
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        x = dr.arange(t.UInt32, 10) + t.UInt32(2295)
+        dr.eval(x)
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    assert _size_literals(kernels, 2296) == {2295} and not _size_literals(kernels, 2400)
 
 
 @pytest.mark.parametrize("max_leaf_size", [1, 3])

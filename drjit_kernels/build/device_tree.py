@@ -73,6 +73,10 @@ class Nodes:
             old = dr.scatter_inc(arrivals, up)
             dr.eval(old)
             p = dr.gather(t.UInt32, up, dr.compress(old == 1))
+            # Evaluated each pass: near the root a pass holds one node, and a gather from a
+            # one-entry array folds into its expression, so the passes' parent lookups would
+            # chain into one kernel per chain length, a new one for a deeper scene.
+            dr.eval(p)
             if len(p) == 0:
                 if not (len(frontier) == 1 and frontier.numpy()[0] == 0):
                     raise RuntimeError("the device builder's hierarchy is not a tree "
