@@ -50,10 +50,25 @@ max rel t err: the largest |t - t_Mitsuba| / t_Mitsuba over the rays both hit on
 triangle: the single worst ray (grazing rays have an ill-conditioned t), not a typical error."""
 
 
+def resolved_presets(runs) -> list[str]:
+    """A line per config of ``runs`` named after the ``auto`` preset: the flags it ran with
+    (those that differ from TraversalConfig's defaults) per ray type, which may differ."""
+    from travlab.drjit_kernels.config import TraversalConfig
+    default = TraversalConfig().flags()
+    lines = {}
+    for r in runs:
+        if not str(r.get("config", "")).startswith("auto") or not isinstance(r.get("flags"), dict):
+            continue
+        flags = ", ".join(f"{k}={str(v).lower()}" for k, v in r["flags"].items() if v != default.get(k)) or "defaults"
+        lines.setdefault(r["config"], {}).setdefault(flags, []).append(r["ray_type"])
+    return [f"{name}: " + "; ".join(f"{', '.join(dict.fromkeys(rts))} rays {flags}" for flags, rts in by.items())
+            for name, by in lines.items()]
+
+
 def print_table(console, doc):
     from rich.table import Table
     table = Table(title=f"travlab {doc['travlab_version']} on {doc['device']} ({doc['variant']})")
-    table.caption = COLUMNS
+    table.caption = "\n".join([COLUMNS, *resolved_presets(doc["runs"])])
     for col, just in (("scene", "left"), ("rays", "left"), ("config", "left"), ("count", "right"),
                       ("travlab", "right"), ("Mitsuba", "right"), ("ratio", "right"),
                       ("hit agree", "right"), ("tri agree", "right"), ("max rel t err", "right")):
