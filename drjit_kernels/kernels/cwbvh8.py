@@ -37,15 +37,6 @@ def highest_bit(bits):
     return 31 - dr.lzcnt(bits)
 
 
-def any_hit_order(octinv, unordered: bool):
-    """``octinv``, or where ``unordered`` (an any-hit ray, whose first hit ends it wherever it
-    lies) the slot order itself as a literal: the ray takes a node group's children in slot
-    order, not nearest first, which saves the octant's xor at every child and a register of
-    loop state (AO rays on an AVX2 EPYC: 1.13x / 1.06x on sibenik / crytek_sponza's device SBVH
-    trees, 1.01-1.04x on binned SAH ones; results/llvm/any_hit_order_ab.json)."""
-    return dr.zeros(backend().UInt32, dr.width(octinv)) if unordered else octinv
-
-
 @syntax
 def take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr):
     """(nodeIdx, nodeBits, stackPtr): the node group's highest inner-child bit taken (its
@@ -99,8 +90,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
-    nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
-    octinv = any_hit_order(octinv, any_hit and not instanced)
+    nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
     lvl = LevelState.top(ray) if instanced else None
 
     while alive:
@@ -108,8 +98,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
             if ~busy:
                 work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
                                                                 cfg, stats, lvl.hitInst if instanced else None)
-                nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray)
-                octinv = any_hit_order(octinv, any_hit and not instanced)
+                nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
                 lvl = LevelState.top(ray) if instanced else lvl
 
         # Next node: the highest inner-child bit of the node group.

@@ -28,16 +28,20 @@ def new_stack(cfg):
     return dr.alloc_local(UInt32, cfg.stack_size), dr.alloc_local(UInt32, cfg.stack_size)
 
 
-def start(ray):
+def start(ray, unordered: bool = False):
     """(nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv) of a lane at the root
     of ``ray`` (the root as the only hit inner child); an invalid ray starts with nothing
-    to do."""
+    to do. With ``unordered`` (an any-hit ray, whose first hit ends it wherever it lies),
+    octinv is the slot order itself as a literal: the ray takes a node group's children in
+    slot order, not nearest first, which saves the octant's xor at every child and a register
+    of loop state (AO rays on an AVX2 EPYC: 1.13x / 1.06x on sibenik / crytek_sponza's device
+    SBVH trees, 1.01-1.04x on binned SAH ones; results/llvm/any_hit_order_ab.json)."""
     UInt32 = backend().UInt32
     L = dr.width(ray.valid)
     zero = dr.zeros(UInt32, L)
     return (zero, dr.select(ray.valid, UInt32(ROOT_GROUP), 0), dr.zeros(UInt32, L),
             dr.zeros(UInt32, L), dr.zeros(UInt32, L), backend().Bool(ray.valid),
-            ray_octant_inverse(ray.idir))
+            dr.zeros(UInt32, L) if unordered else ray_octant_inverse(ray.idir))
 
 
 def push(stack, stackPtr, nodeBase, nodeBits):
