@@ -156,10 +156,9 @@ def parse_properties(props) -> dict:
     except ValueError as e:
         raise ValueError(f"{NAME} integrator: traversal flag properties "
                          f"({', '.join(f'{k}={v!r}' for k, v in flags.items())}): {e}") from None
-    # ``auto`` resolves per ray type: the camera rays and the secondary rays may differ.
-    out["configs"] = {ray_type: parse_config_spec(given.get("config", PROPERTIES["config"][1]), ray_type, **flags)
-                      for ray_type in RAY_TYPES}
     out["config_name"] = given.get("config", PROPERTIES["config"][1])
+    # ``auto`` resolves per ray type: the camera rays and the secondary rays may differ.
+    out["configs"] = {ray_type: parse_config_spec(out["config_name"], ray_type, **flags) for ray_type in RAY_TYPES}
     out["flags"] = flags
     out["given"] = given
     if out["stats"] and out["reference"]:

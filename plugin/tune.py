@@ -32,6 +32,19 @@ def score(rows, spec) -> float:
     return math.exp(sum(math.log(x) for x in rates) / len(rates)) if rates else 0.0
 
 
+def _candidates(best: dict, flag: str) -> list:
+    """(spec, flags) of ``best`` with each value of ``flag`` that forms a valid configuration."""
+    out = []
+    for value in CHOICES[flag]:
+        trial = {**best, flag: value}
+        try:
+            TraversalConfig(**trial)
+        except ValueError:
+            continue
+        out.append((_spec(trial), trial))
+    return out
+
+
 def tune(refs, opts, progress=None, passes: int = 2, log=print):
     """(best flags, best score, every measured row)."""
     best = {}
@@ -40,14 +53,7 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
     for _ in range(passes):
         changed = False
         for flag in TUNABLE:
-            candidates = []
-            for value in CHOICES[flag]:
-                trial = {**best, flag: value}
-                try:
-                    TraversalConfig(**trial)
-                except ValueError:
-                    continue
-                candidates.append((_spec(trial), trial))
+            candidates = _candidates(best, flag)
             specs = list(dict.fromkeys(spec for spec, _ in candidates))
             opts.configs = tuple(specs)
             rows = [r for ref in refs for r in bench_scene(ref, opts, progress)]
@@ -73,14 +79,7 @@ def tune(refs, opts, progress=None, passes: int = 2, log=print):
 def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
     """({ray type: flags laid over ``best``}, the rows measured): the packet size that beats
     ``best``'s own on one ray type alone by more than 1%, timed in one step."""
-    candidates = []
-    for value in CHOICES["packet"]:
-        trial = {**best, "packet": value}
-        try:
-            TraversalConfig(**trial)
-        except ValueError:
-            continue
-        candidates.append((_spec(trial), trial))
+    candidates = _candidates(best, "packet")
     if len(candidates) < 2:
         return {}, []
     opts.configs = tuple(dict.fromkeys(spec for spec, _ in candidates))
