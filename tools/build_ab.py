@@ -11,15 +11,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
-CHILD = """
-import json, sys, time
+from ab_bench import OWN_CODE, tree_env, tree_id
+
+CHILD = f"OWN_CODE = {OWN_CODE!r}\n" + """
+import json, sys, time, warnings
+warnings.simplefilter("ignore", DeprecationWarning)
 import mitsuba as mi
 mi.set_variant(sys.argv[4])
+exec(OWN_CODE.format(tree=sys.argv[5]))
 from travlab.plugin.builders_report import scene_mesh
 from travlab import drjit_kernels as dk
 ref, v, f = scene_mesh(sys.argv[1], mi.variant())
@@ -50,11 +54,10 @@ def main(argv=None) -> int:
         for scene in args.scenes:
             for tree, label in zip(args.trees, labels):
                 for builder in args.builders.split(","):
-                    path = os.pathsep.join([str(tree.resolve()), str(tree.resolve() / "src"),
-                                            os.environ.get("PYTHONPATH", "")])
-                    out = subprocess.run([sys.executable, "-c", CHILD, scene, builder, str(args.repeats), args.variant],
-                                         capture_output=True, text=True, check=True,
-                                         env={**os.environ, "PYTHONPATH": path})
+                    with tempfile.TemporaryDirectory() as tmp:
+                        out = subprocess.run([sys.executable, "-c", CHILD, scene, builder, str(args.repeats),
+                                              args.variant, str(tree.resolve())],
+                                             capture_output=True, text=True, check=True, cwd=tmp, env=tree_env(tree))
                     row = {"round": r, "tree": label, "builder": builder, **json.loads(out.stdout.splitlines()[-1])}
                     rows.append(row)
                     print(f"round {r} {label:4s} {scene} {builder:14s} " + " ".join(f"{x:.3f}" for x in row["seconds"]),
@@ -64,7 +67,7 @@ def main(argv=None) -> int:
         from travlab.drjit_kernels.device import device_name
         doc = {"what": "uncached build seconds of two trees in turn (tools/build_ab.py)",
                "variant": args.variant, "device": device_name("cuda" if args.variant.startswith("cuda") else "llvm"),
-               "trees": labels, "scenes": args.scenes, "builders": args.builders.split(","),
+               "labels": labels, "trees": [tree_id(t) for t in args.trees], "scenes": args.scenes, "builders": args.builders.split(","),
                "rounds": args.rounds, "repeats": args.repeats, "rows": rows}
         args.out.write_text(json.dumps(doc, indent=1))
     return 0
