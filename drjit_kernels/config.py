@@ -51,6 +51,9 @@ class TraversalConfig:
                               "for the scene, else moller_trumbore (README, Limits)")
     stack_size: int = flag(64, tune=False, doc="per-lane traversal stack entries (2..1024); "
                            "the tree's depth must fit")
+    stack_top: int = flag(0, (0, 1, 2, 3, 4), doc="stack entries a lane keeps in registers "
+                          "above its local-memory stack (cwbvh8; 0: all in local memory, as the "
+                          "paper's kernels)")
     packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(while_while, either layout)")
@@ -90,6 +93,9 @@ class TraversalConfig:
                              "postpone=0, persistent=false (one stack and one node fetch per packet "
                              f"of rays, on either layout); use packet=1 with loop={self.loop!r}, "
                              f"postpone={self.postpone}, persistent={str(self.persistent).lower()}")
+        if self.stack_top and self.layout != "cwbvh8":
+            raise ValueError(f"TraversalConfig.stack_top={self.stack_top} is built for layout='cwbvh8' "
+                             f"(its stack of node groups); with layout={self.layout!r} use stack_top=0")
         if not (isinstance(self.stack_size, int) and not isinstance(self.stack_size, bool)
                 and 2 <= self.stack_size <= 1024):
             raise ValueError(f"TraversalConfig.stack_size={self.stack_size!r} is invalid; "

@@ -18,6 +18,7 @@ from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, parse_config_
     ("layout", "bvh4", "bvh2, cwbvh8"),
     ("stack_size", 1, "2 to 1024"),
     ("stack_size", 64.0, "2 to 1024"),
+    ("stack_top", 5, "0, 1, 2, 3, 4"),
     ("fetch_threshold", 0.0, "0 < x <= 1"),
     ("fetch_threshold", 0.6, "warp vote"),
 ])
@@ -35,7 +36,7 @@ def test_invalid_combination():
 def test_every_listed_value_is_accepted_somewhere():
     for flag, values in CHOICES.items():
         for v in values:
-            base = {"loop": "while_while"} if flag == "postpone" else {}
+            base = {"loop": "while_while"} if flag == "postpone" else {"layout": "cwbvh8"} if flag == "stack_top" else {}
             assert getattr(dk.TraversalConfig(**base, **{flag: v}), flag) == v
 
 

@@ -29,7 +29,8 @@ WIDE_CONFIGS = [
     dk.TraversalConfig(layout="cwbvh8"),
     dk.TraversalConfig(layout="cwbvh8", loop="if_if", int_minmax=True, triangle_test="moller_trumbore"),
     dk.TraversalConfig(layout="cwbvh8", persistent=True, int_minmax=True, triangle_test="watertight"),
-    dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight")]
+    dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight"),
+    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3)]
 
 
 def configs_for(accel):
@@ -44,7 +45,7 @@ F32 = np.float32
 
 def _name(cfg):
     return (f"{cfg.layout}/{cfg.loop}/{cfg.triangle_test}/p{cfg.postpone}/imm{int(cfg.int_minmax)}"
-            f"/pers{int(cfg.persistent)}")
+            f"/pers{int(cfg.persistent)}/top{cfg.stack_top}")
 
 
 # --- scenes --------------------------------------------------------------------------------------

@@ -30,6 +30,8 @@ def _configs():
             and c.triangle_fetch == "gather"]
     for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
         wide += [c.replace(node_fetch=node, triangle_fetch=tri) for c in wide[i:24:5]]
+    # the stack's top in registers, on a sample of those
+    wide += [c.replace(stack_top=1 + i % 4) for i, c in enumerate(wide[::3])]
     return out + wide
 
 
@@ -40,10 +42,11 @@ CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
                               node_fetch="texture"),
            dk.TraversalConfig(postpone=1, persistent=True, triangle_fetch="texture"),
            dk.TraversalConfig(layout="cwbvh8", int_minmax=True),
-           dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight", persistent=True)]
+           dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight", persistent=True),
+           dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3)]
 LAYOUTS = ("bvh2", "cwbvh8")
-#: CONFIGS as parameters: the first and the first cwbvh8 one in the quick loop, the rest slow.
-QUICK = (0, 5)
+#: CONFIGS as parameters: the first and the first cwbvh8 ones in the quick loop, the rest slow.
+QUICK = (0, 5, 7)
 CONFIG_PARAMS = [pytest.param(c, marks=() if i in QUICK else pytest.mark.slow, id=f"cfg{i}")
                  for i, c in enumerate(CONFIGS)]
 
@@ -64,7 +67,8 @@ def check(v, f, o, d, tmin, tmax, cfg):
 
 
 @pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.layout}-{c.loop}-p{c.postpone}-{c.triangle_test}"
-                         f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}")
+                         f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}"
+                         f"-top{c.stack_top}")
 @pytest.mark.slow
 def test_every_flag_combination(cfg):
     v, f = soup(5)
@@ -204,11 +208,11 @@ def test_each_flag_changes_the_cwbvh8_kernel():
     ir = _kernel_ir(acc, r, base)
     for change in ({"loop": "if_if"}, {"int_minmax": True}, {"triangle_test": "moller_trumbore"},
                    {"triangle_test": "watertight"}, {"stack_size": 32}, {"persistent": True},
-                   {"node_fetch": "texture"}, {"triangle_fetch": "texture"}):
+                   {"node_fetch": "texture"}, {"triangle_fetch": "texture"}, {"stack_top": 1}, {"stack_top": 3}):
         assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
 
 
-@pytest.mark.parametrize("cfg", CONFIGS[:3] + CONFIGS[-2:])
+@pytest.mark.parametrize("cfg", CONFIGS[:3] + CONFIGS[-3:])
 def test_stats_counters(cfg):
     v, f = soup(8)
     o, d = rays(8, 2000, v)

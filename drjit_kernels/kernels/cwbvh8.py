@@ -25,7 +25,7 @@ from ..layout.fetch import fetch4
 from .inputs import kernel_inputs
 from .instance import enter_instance
 from .lane_state import LevelState, begin, refill, results
-from .node_cwbvh8 import new_stack, pop, push, ray_octant_inverse, start, visit_wide_node
+from .node_cwbvh8 import new_stack, new_top, pop, push, ray_octant_inverse, start, visit_wide_node
 from .syntax import syntax
 from .triangle import instance_reference, intersect_record
 
@@ -38,18 +38,18 @@ def highest_bit(bits):
 
 
 @syntax
-def take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr):
-    """(nodeIdx, nodeBits, stackPtr): the node group's highest inner-child bit taken (its
-    nearest remaining child in octant order) and that child's node index; the rest of the
-    group is pushed if anything is left."""
+def take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top):
+    """(nodeIdx, nodeBits, stackPtr, top): the node group's highest inner-child bit taken
+    (its nearest remaining child in octant order) and that child's node index; the rest of
+    the group is pushed if anything is left."""
     UInt32 = backend().UInt32
     bit = highest_bit(nodeBits)
     nodeBits &= ~(UInt32(1) << UInt32(bit))
     slot = (UInt32(bit) - 24) ^ octinv
     nodeIdx = nodeBase + dr.popcnt(nodeBits & ((UInt32(1) << slot) - 1))
     if nodeBits > NO_INNER:
-        stackPtr = push(stack, stackPtr, nodeBase, nodeBits)
-    return nodeIdx, nodeBits, stackPtr
+        stackPtr, top = push(stack, stackPtr, top, nodeBase, nodeBits)
+    return nodeIdx, nodeBits, stackPtr, top
 
 
 def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
@@ -90,6 +90,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
+    top = new_top(cfg, dr.width(alive))
     nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
     lvl = LevelState.top(ray) if instanced else None
 
@@ -106,7 +107,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if if_if:
             step &= triBits == 0
         if step:
-            nodeIdx, nodeBits, stackPtr = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr)
+            nodeIdx, nodeBits, stackPtr, top = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top)
             nodeBase, nodeBits, triBase, triBits, leafHits = visit(nodes, nodeIdx, ray, octinv,
                                                                    hitT, cfg, stats)
             if stats:
@@ -144,12 +145,12 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
                     count = count.add(triangle_tests=1, iterations=1)
         if instanced:
             if entering:
-                stackPtr, nodeBase, nodeBits, triBits, ray, octinv, lvl = enter(
-                    instances, index, stack, stackPtr, nodeBase, nodeBits, triBase, restBits, lvl, cfg)
+                stackPtr, top, nodeBase, nodeBits, triBits, ray, octinv, lvl = enter(
+                    instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, restBits, lvl, cfg)
 
         if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
-                nodeBase, nodeBits, stackPtr = pop(stack, stackPtr)
+                nodeBase, nodeBits, stackPtr, top = pop(stack, stackPtr, top)
                 if instanced:
                     popped = t.Bool(True)
             else:
@@ -174,16 +175,16 @@ INSTANCE_EXIT_BASE = 0xFFFFFFFF
 
 
 @syntax
-def enter(instances, index, stack, stackPtr, nodeBase, nodeBits, triBase, triBits, lvl, cfg):
+def enter(instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, triBits, lvl, cfg):
     """Enter instance ``index``: push the rest of the node group, the rest of the triangle
-    group and the exit entry; returns (stackPtr, nodeBase, nodeBits, triBits, ray, octinv,
-    lvl) at the group tree's root."""
+    group and the exit entry; returns (stackPtr, top, nodeBase, nodeBits, triBits, ray,
+    octinv, lvl) at the group tree's root."""
     UInt32 = backend().UInt32
     if nodeBits > NO_INNER:
-        stackPtr = push(stack, stackPtr, nodeBase, nodeBits)
+        stackPtr, top = push(stack, stackPtr, top, nodeBase, nodeBits)
     if triBits != 0:
-        stackPtr = push(stack, stackPtr, triBase, triBits)
-    stackPtr = push(stack, stackPtr, UInt32(INSTANCE_EXIT_BASE), UInt32(0))
+        stackPtr, top = push(stack, stackPtr, top, triBase, triBits)
+    stackPtr, top = push(stack, stackPtr, top, UInt32(INSTANCE_EXIT_BASE), UInt32(0))
     root, ray = enter_instance(instances, index, lvl.world, cfg)
-    return (stackPtr, UInt32(root), UInt32(ROOT_GROUP), UInt32(0), ray, ray_octant_inverse(ray.idir),
+    return (stackPtr, top, UInt32(root), UInt32(ROOT_GROUP), UInt32(0), ray, ray_octant_inverse(ray.idir),
             lvl.replace(inst=backend().Int32(index)))

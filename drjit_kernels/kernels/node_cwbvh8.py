@@ -20,12 +20,24 @@ from ..layout.fetch import fetch4
 from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .ray_box import CONSERVATIVE, vmax, vmin
+from .syntax import syntax
 
 
 def new_stack(cfg):
-    """Two stacks in step: the base and the bits of each pushed node group."""
+    """A lane's stack of node groups below its top ``cfg.stack_top`` entries (new_top):
+    two local arrays in step, the base and the bits of each entry."""
     UInt32 = backend().UInt32
     return dr.alloc_local(UInt32, cfg.stack_size), dr.alloc_local(UInt32, cfg.stack_size)
+
+
+def new_top(cfg, lanes: int) -> tuple:
+    """The stack's top ``cfg.stack_top`` entries, held in registers (loop state): (base,
+    bits) of each, newest first.
+
+    On the CPU a local-memory push is a scatter, which AVX2 has not: LLVM writes each lane
+    under a branch of its own. A shallow stack (an AO ray's holds at most 3 groups on 96%
+    of rays) then never leaves registers."""
+    return tuple(dr.zeros(backend().UInt32, lanes) for _ in range(2 * cfg.stack_top))
 
 
 def start(ray, unordered: bool = False):
@@ -44,19 +56,51 @@ def start(ray, unordered: bool = False):
             dr.zeros(UInt32, L) if unordered else ray_octant_inverse(ray.idir))
 
 
-def push(stack, stackPtr, nodeBase, nodeBits):
-    """stackPtr after pushing the node group (nodeBase, nodeBits)."""
-    stackBase, stackBits = stack
-    stackBase[stackPtr] = nodeBase
-    stackBits[stackPtr] = nodeBits
-    return stackPtr + 1
+def push(stack, stackPtr, top, nodeBase, nodeBits):
+    """(stackPtr, top) after pushing the node group (nodeBase, nodeBits); with a top in
+    registers, its oldest entry moves to local memory when they are full."""
+    if not top:
+        stackBase, stackBits = stack
+        stackBase[stackPtr] = nodeBase
+        stackBits[stackPtr] = nodeBits
+        return stackPtr + 1, top
+    return _push_cached(stack, stackPtr, top, nodeBase, nodeBits)
 
 
-def pop(stack, stackPtr):
-    """(nodeBase, nodeBits, stackPtr): the top node group, and the pointer below it."""
-    stackBase, stackBits = stack
+def pop(stack, stackPtr, top):
+    """(nodeBase, nodeBits, stackPtr, top): the top node group, and the stack below it."""
     stackPtr = stackPtr - 1
-    return stackBase[stackPtr], stackBits[stackPtr], stackPtr
+    if not top:
+        stackBase, stackBits = stack
+        return stackBase[stackPtr], stackBits[stackPtr], stackPtr, top
+    return _pop_cached(stack, stackPtr, top)
+
+
+@syntax
+def _push_cached(stack, stackPtr, top, nodeBase, nodeBits):
+    """The registers hold copies: a caller's in-place update of nodeBits (``&=``) must not
+    reach the entry it pushed."""
+    UInt32 = backend().UInt32
+    T = len(top) // 2
+    stackBase, stackBits = stack
+    if stackPtr >= T:
+        stackBase[stackPtr - T] = top[-2]
+        stackBits[stackPtr - T] = top[-1]
+    return stackPtr + 1, (UInt32(nodeBase), UInt32(nodeBits)) + tuple(top[:-2])
+
+
+@syntax
+def _pop_cached(stack, stackPtr, top):
+    """``stackPtr`` already decremented."""
+    T = len(top) // 2
+    stackBase, stackBits = stack
+    UInt32 = backend().UInt32
+    lanes = dr.width(stackPtr)
+    deeperBase, deeperBits = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
+    if stackPtr >= T:
+        deeperBase = stackBase[stackPtr - T]
+        deeperBits = stackBits[stackPtr - T]
+    return top[0], top[1], stackPtr, tuple(top[2:]) + (deeperBase, deeperBits)
 
 
 def ray_octant_inverse(idir):

@@ -23,7 +23,7 @@ from ..layout.cwbvh8 import ROOT_GROUP
 from ..layout.fetch import fetch4
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
-from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, pop, ray_octant_inverse, \
+from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, new_top, pop, ray_octant_inverse, \
     visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .syntax import syntax
@@ -51,6 +51,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     octinv = packet_octant_inverse(ray, active)
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
+    top = new_top(cfg, lanes)
     nodeBase = dr.zeros(UInt32, lanes)
     nodeBits = dr.select(anyActive, UInt32(ROOT_GROUP), 0)
     triBase = dr.zeros(UInt32, lanes)
@@ -61,7 +62,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     while busy:
         # Next node: one fetch, K rays' child tests, the union of their hits.
         if nodeBits > NO_INNER:
-            nodeIdx, nodeBits, stackPtr = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr)
+            nodeIdx, nodeBits, stackPtr, top = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top)
             words = fetch_wide_words(nodes, nodeIdx)
             hitmask = dr.zeros(UInt32, lanes)
             leafMask = dr.zeros(UInt32, lanes)
@@ -97,7 +98,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
 
         if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
-                nodeBase, nodeBits, stackPtr = pop(stack, stackPtr)
+                nodeBase, nodeBits, stackPtr, top = pop(stack, stackPtr, top)
             else:
                 busy = t.Bool(False)
 
