@@ -84,7 +84,7 @@ class TraversalConfig:
             raise ValueError(f"TraversalConfig.postpone={self.postpone} needs loop='while_while' "
                              f"(speculative traversal parks leaves between the node and leaf "
                              f"loops); with loop={self.loop!r} use postpone=0")
-        if False and self.postpone and self.layout == "cwbvh8":
+        if self.postpone and self.layout == "cwbvh8":
             raise ValueError(f"TraversalConfig.postpone={self.postpone} does not apply to "
                              "layout='cwbvh8': its kernel holds the hit leaves of a node as a "
                              "triangle group, there is no leaf to park; use postpone=0")

@@ -93,9 +93,6 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     top = new_top(cfg, dr.width(alive))
     nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
     lvl = LevelState.top(ray) if instanced else None
-    park = cfg.postpone
-    parked = new_parking(park, dr.width(triBits))
-    it = dr.zeros(UInt32, dr.width(triBits)) if park else None
 
     while alive:
         if cfg.persistent:
@@ -104,24 +101,15 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
                                                                 cfg, stats, lvl.hitInst if instanced else None)
                 nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
                 lvl = LevelState.top(ray) if instanced else lvl
-                if park > 0:
-                    parked = new_parking(park, dr.width(triBits))
 
         # Next node: the highest inner-child bit of the node group.
         step = nodeBits > NO_INNER
         if if_if:
             step &= triBits == 0
-        if park > 0:
-            step &= parked[-1][1] == 0
         if step:
             nodeIdx, nodeBits, stackPtr, top = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top)
-            if park > 0:
-                nodeBase, nodeBits, newBase, newBits, leafHits = visit(nodes, nodeIdx, ray, octinv,
-                                                                       hitT, cfg, stats)
-                triBase, triBits, parked = park_group(triBase, triBits, parked, newBase, newBits)
-            else:
-                nodeBase, nodeBits, triBase, triBits, leafHits = visit(nodes, nodeIdx, ray, octinv,
-                                                                       hitT, cfg, stats)
+            nodeBase, nodeBits, triBase, triBits, leafHits = visit(nodes, nodeIdx, ray, octinv,
+                                                                   hitT, cfg, stats)
             if stats:
                 count = count.add(inner_nodes=1, leaves=leafHits)
 
@@ -142,21 +130,6 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
                     triBits = dr.select(reference, 0, triBits)
                 if stats:
                     count = count.add(triangle_tests=1)
-        elif park > 0:
-            # Every (park + 1)-th iteration, the same for the whole SIMD packet: the triangles
-            # of every group the lane has parked, oldest first.
-            if it % (park + 1) == park:
-                while triBits != 0:
-                    triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
-                        cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims)
-                    if any_hit:
-                        if hit:
-                            parked = new_parking(park, dr.width(triBits))
-                    if triBits == 0:
-                        triBase, triBits, parked = unpark(parked)
-                    if stats:
-                        count = count.add(triangle_tests=1, iterations=1)
-            it += 1
         else:
             while triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
@@ -175,14 +148,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
                 stackPtr, top, nodeBase, nodeBits, triBits, ray, octinv, lvl = enter(
                     instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, restBits, lvl, cfg)
 
-        if park > 0:
-            # Speculative: a lane with parked triangles goes on to its next node group.
-            if nodeBits <= NO_INNER:
-                if stackPtr > 0:
-                    nodeBase, nodeBits, stackPtr, top = pop(stack, stackPtr, top)
-                elif triBits == 0:
-                    busy = t.Bool(False)
-        elif (nodeBits <= NO_INNER) & (triBits == 0):
+        if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
                 nodeBase, nodeBits, stackPtr, top = pop(stack, stackPtr, top)
                 if instanced:
@@ -202,32 +168,6 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
             alive = busy
 
     return results(cfg, stats, work, hitT, hitAddr, count, lvl.hitInst if instanced else None)
-
-
-def new_parking(park: int, lanes: int):
-    """``park`` empty (triBase, triBits) slots for triangle groups a lane parks."""
-    UInt32 = backend().UInt32
-    return tuple((dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)) for _ in range(park))
-
-
-def park_group(triBase, triBits, parked, newBase, newBits):
-    """(triBase, triBits, parked) with the group (newBase, newBits) in the first empty
-    slot: the lane's groups stay in the order they were found, the oldest in triBits."""
-    groups = [(triBase, triBits), *parked]
-    placed = newBits == 0
-    for k, (base, bits) in enumerate(groups):
-        here = ~placed & (bits == 0)
-        groups[k] = (dr.select(here, newBase, base), dr.select(here, newBits, bits))
-        placed |= here
-    return groups[0][0], groups[0][1], tuple(groups[1:])
-
-
-def unpark(parked):
-    """(triBase, triBits, parked): the oldest parked group taken out, the rest moved up."""
-    UInt32 = backend().UInt32
-    (base, bits), rest = parked[0], parked[1:]
-    zero = dr.zeros(UInt32, dr.width(bits))
-    return base, bits, (*rest, (zero, zero))
 
 
 #: the base of the stack entry that ends an instance (its bits are 0).
