@@ -1,6 +1,7 @@
 """The measurement tools' own kernels and coverage: tools/cwbvh8_variants.py's uncompressed
 8-wide node hits what the quantised node and brute force hit (its numbers go into result
-files), and tools/kernel_fingerprint.py covers the packet kernels."""
+files), tools/kernel_fingerprint.py covers the packet kernels, tools/kernel_hashes.py's hashes are
+stable, and tools/compaction_bound.py counts what packets pay."""
 
 from __future__ import annotations
 
@@ -103,3 +104,34 @@ def test_isa_bench_holds_both_sides_to_avx2_and_keeps_the_hits(tmp_path):
         assert run["hit_agreement"] == 1.0, run
         assert run["stats"].get("simd_width", 8) == 8, run["stats"]      # SIMD efficiency over 8 lanes
         assert run["triangle_agreement"] is None or run["triangle_agreement"] >= 0.9999, run
+
+
+def test_compaction_bound_counts_what_a_packet_pays():
+    """A packet pays its slowest ray's iterations for every lane; a cut relaunches the rays
+    still running in full packets."""
+    bound = tool("compaction_bound")
+    it = np.array([1, 1, 1, 9, 2, 2, 2, 2], np.int64)
+    assert bound.packet_slots(it, 4) == 4 * 9 + 4 * 2
+    assert bound.packet_slots(it, 3) == 3 * 1 + 3 * 9 + 3 * 2        # a last, partial packet pays in full
+    total, carried = bound.with_cuts(it, (2,), 4)
+    # up to 2 iterations for everyone (4 * 2 + 4 * 2), then the one ray left with 7 more
+    assert total == 16 + 4 * 7 and carried == [1 / 8]
+    total, carried = bound.with_cuts(it, (2, 5), 4)
+    assert total == 16 + 4 * 3 + 4 * 4 and carried == [1 / 8, 1 / 8]
+
+
+@pytest.mark.slow
+def test_kernel_hashes_of_one_tree_twice_are_identical(tmp_path):
+    """The hashes are Dr.Jit's of the kernels' IR, the same from one process to the next;
+    a flag that changes a kernel changes its hash."""
+    hashes = tool("kernel_hashes")
+    root = TOOLS.parent
+    out = tmp_path / "h.txt"
+    assert hashes.main(["--trees", str(root), str(root), "--configs", "baseline:layout=cwbvh8,baseline",
+                        "--labels", "a,b", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "IDENTICAL" in text.splitlines()[0] and str(root) not in text
+    lines = [line for line in text.splitlines() if line.startswith("baseline:layout=cwbvh8 ")]
+    assert len(lines) == 8 and all(len(line.split()) == 6 for line in lines)
+    plain = hashes.hashes(root, "llvm_ad_rgb", ["baseline:layout=cwbvh8", "baseline:layout=cwbvh8:stack_top=2"])
+    assert plain[0].split()[3:] != plain[4].split()[3:]                # closest, plain: another trace kernel
