@@ -197,6 +197,22 @@ def parse_config_spec(spec: str, ray_type: str | None = None, **overrides) -> Tr
     return resolve_config(preset.strip() or "baseline", ray_type, **flags)
 
 
+def _valid_change(cfg: TraversalConfig, name: str, value) -> dict | None:
+    """{name: value} if that is a valid change of ``cfg``; for ``layout``, else with the one
+    flag of ``cfg`` that only the other layout has set back to its default (``auto`` on LLVM:
+    ``layout=bvh2:stack_top=0``; ``kepler``: ``layout=cwbvh8:postpone=0``); else None."""
+    extras = [{}]
+    if name == "layout":
+        extras += [{k: DEFAULTS[k]} for k in FIELDS if k != name and getattr(cfg, k) != DEFAULTS[k]]
+    for extra in extras:
+        try:
+            cfg.replace(**{name: value}, **extra)
+        except ValueError:
+            continue
+        return {name: value, **extra}
+    return None
+
+
 def ablation_specs(base: str = "kepler") -> list[str]:
     """``base`` and each single-flag change of it that forms a valid config: the rows of
     a Table 2 for today's hardware. For ``auto``, the changes of its configuration of any
@@ -209,11 +225,9 @@ def ablation_specs(base: str = "kepler") -> list[str]:
             for value in values:
                 if value == getattr(cfg, name):
                     continue
-                try:
-                    cfg.replace(**{name: value})
-                except ValueError:
-                    continue
-                specs.append(f"{base}:{name}={str(value).lower()}")
+                change = _valid_change(cfg, name, value)
+                if change is not None:
+                    specs.append(":".join([base] + [f"{k}={str(v).lower()}" for k, v in change.items()]))
         for size in (32, 128):
             if size != cfg.stack_size:
                 specs.append(f"{base}:stack_size={size}")

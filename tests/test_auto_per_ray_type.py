@@ -95,6 +95,8 @@ def test_ablation_of_auto_has_each_ray_types_single_flag_rows(fresh_cache):
     assert specs[0] == "auto" and len(specs) == len(set(specs))
     assert "auto:packet=1" in specs and "auto:packet=4" in specs      # camera rays' and the others' change
     assert parse_config_spec("auto:packet=1", "primary") == parse_config_spec("auto", "ao")
+    # the other layout keeps its row: stack_top, which bvh2 has not, goes back to its default with it
+    assert "auto:layout=bvh2:stack_top=0" in specs
     for spec in specs:
         for ray_type in tuning.RAY_TYPES:
             parse_config_spec(spec, ray_type)                          # every row valid for every ray type

@@ -91,6 +91,7 @@ def test_ablation_and_tune_store_auto(tmp_path, monkeypatch, capsys):
     assert specs[0] == "kepler" and "kepler:int_minmax=false" in specs
     assert all(dk.config.parse_config_spec(s) for s in specs)        # every row is valid
     assert not any("loop=if_if" in s for s in specs)                  # invalid with postpone=2
+    assert "kepler:layout=cwbvh8:postpone=0" in specs                 # the 8-wide layout has no postpone
     monkeypatch.setenv("TRAVLAB_CACHE", str(tmp_path))
     assert auto_flags("llvm")[1] == "default"
     out = tmp_path / "tune.json"
