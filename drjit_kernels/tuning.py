@@ -22,8 +22,8 @@ from .device import device_name
 #: min/max, 1.3-2.1x bvh2's fastest preset in results/llvm/cwbvh8.json (fewer traversal
 #: steps, each a few packet gathers whatever its width), with the stack's top three entries
 #: in registers: AO 1.07-1.09x, diffuse 1.14-1.17x, per-ray camera rays 1.00-1.05x on an AVX2
-#: EPYC (results/llvm/stack_top.json), where each local-memory push is a scatter. CUDA: what ``travlab tune`` found on
-#: an H100 (results/cuda/tune.json), still the fastest at the full protocol in
+#: EPYC (results/llvm/stack_top.json), where each local-memory push is a scatter. CUDA: what
+#: ``travlab tune`` found on an H100 (results/cuda/tune.json), still the fastest at the full protocol in
 #: results/cuda/cwbvh8_variants.json: bvh2, the if-if loop with integer min/max.
 DEFAULT_AUTO = {
     "llvm": {"layout": "cwbvh8", "int_minmax": True, "stack_top": 3},

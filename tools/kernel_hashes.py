@@ -8,7 +8,8 @@ Each tree runs in its own process (its packages first on PYTHONPATH, as tools/ab
 and traces one fixed random scene with each config of --configs, closest and any hit, with
 and without counters, recording the hash of every kernel dk.trace launches (ray set-up,
 trace, hits). The hash is Dr.Jit's of the kernel's IR, so equal hashes are equal code.
-Exit status 0 when every hash matches, 1 otherwise.
+Exit status 0 when every hash matches, 1 otherwise. Texture-fetch configs are left out of
+the default list: on LLVM their kernels differ between two runs of one tree (CONTRIBUTING).
 """
 
 from __future__ import annotations
