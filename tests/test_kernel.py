@@ -227,3 +227,17 @@ def test_stats_counters(cfg):
     assert (s["triangle_tests"] <= 8 * s["leaves"]).all()  # leaves hold at most 8 triangles
     assert (s["iterations"] >= s["inner_nodes"]).all()
     assert s["inner_nodes"].max() < acc.n_nodes + 1
+
+
+@pytest.mark.parametrize("n", [10, 1000, 3000])
+def test_texture_memory_is_aligned(n):
+    """A texture's texels start on a 64-byte boundary: Dr.Jit keeps the numpy memory in
+    place on LLVM and compiles the texel lookup as one packet gather only when it is
+    aligned (numpy's own 16-byte alignment gave scalar gathers in some runs, and kernels
+    up to 2x slower: results/llvm/texture_aligned_ab.json)."""
+    from travlab.drjit_kernels.layout.fetch import texture_buffer
+    buf = texture_buffer(np.random.default_rng(n).random((n, 4)).astype(np.float32))
+    texels = np.frombuffer(buf.texture.tensor().array.memview(), np.uint8)
+    assert texels.ctypes.data % 64 == 0
+    assert np.array_equal(texels.view(np.float32).reshape(-1, 4)[:n],
+                          np.random.default_rng(n).random((n, 4)).astype(np.float32))

@@ -8,8 +8,8 @@ Each tree runs in its own process (its packages first on PYTHONPATH, as tools/ab
 and traces one fixed random scene with each config of --configs, closest and any hit, with
 and without counters, recording the hash of every kernel dk.trace launches (ray set-up,
 trace, hits). The hash is Dr.Jit's of the kernel's IR, so equal hashes are equal code.
-Exit status 0 when every hash matches, 1 otherwise. Texture-fetch configs are left out of
-the default list: on LLVM their kernels differ between two runs of one tree (CONTRIBUTING).
+Exit status 0 when every hash matches, 1 otherwise. Texture-fetch kernels of trees from before
+the texture's memory was aligned differ between two runs on LLVM (CONTRIBUTING).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from ab_bench import OWN_CODE, tree_env, tree_id  # noqa: E402
 DEFAULT_CONFIGS = ("baseline", "auto", "kepler", "baseline:loop=if_if:persistent=true", "baseline:layout=cwbvh8",
                    "baseline:layout=cwbvh8:int_minmax=true", "baseline:layout=cwbvh8:loop=if_if",
                    "baseline:layout=cwbvh8:persistent=true", "baseline:layout=cwbvh8:packet=4",
-                   "baseline:layout=cwbvh8:packet=8", "baseline:packet=4")
+                   "baseline:layout=cwbvh8:packet=8", "baseline:packet=4",
+                   "baseline:node_fetch=texture:triangle_fetch=texture", "baseline:layout=cwbvh8:node_fetch=texture")
 
 TRACE = """
 import sys, warnings

@@ -13,7 +13,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import backend
+from ..backend import aligned_zeros, backend
 
 TEXTURE_WIDTH = 4096
 
@@ -36,7 +36,10 @@ def texture_buffer(array4: np.ndarray) -> TextureBuffer:
     n = len(array4)
     width = min(TEXTURE_WIDTH, 1 << max(0, int(np.ceil(np.log2(max(n, 1))))))
     height = 1 << max(0, int(np.ceil(np.log2(max(1, -(-n // width))))))
-    grid = np.zeros((height * width, 4), np.float32)
+    # Dr.Jit keeps the tensor's numpy memory on LLVM: aligned, so that its texel loads are
+    # packet gathers in every run (numpy's own alignment varies between runs, and with it the
+    # compiled lookup: packet or scalar gathers).
+    grid = aligned_zeros((height * width, 4), np.float32)
     grid[:n] = array4
     tensor = t.TensorXf(grid.reshape(height, width, 4))
     tex = t.Texture2f(tensor, use_accel=True, filter_mode=dr.FilterMode.Nearest,
