@@ -1,7 +1,8 @@
 """The measurement tools' own kernels and coverage: tools/cwbvh8_variants.py's uncompressed
 8-wide node hits what the quantised node and brute force hit (its numbers go into result
 files), tools/kernel_fingerprint.py covers the packet kernels, tools/kernel_hashes.py's hashes are
-stable, and tools/compaction_bound.py counts what packets pay."""
+stable, tools/compaction_bound.py counts what packets pay, and tools/block_size_bench.py keeps
+the hits at every block size."""
 
 from __future__ import annotations
 
@@ -135,3 +136,25 @@ def test_kernel_hashes_of_one_tree_twice_are_identical(tmp_path):
     assert len(lines) == 8 and all(len(line.split()) == 6 for line in lines)
     plain = hashes.hashes(root, "llvm_ad_rgb", ["baseline:layout=cwbvh8", "baseline:layout=cwbvh8:stack_top=2"])
     assert plain[0].split()[3:] != plain[4].split()[3:]                # closest, plain: another trace kernel
+
+
+def test_block_size_bench_times_both_sides_at_each_block_size(tmp_path):
+    """tools/block_size_bench.py: one row per config and block size, the same hits at every
+    block size and as Mitsuba's, Dr.Jit's block size restored afterwards; a block size that
+    is not a power of two is refused."""
+    import json
+    bench = tool("block_size_bench")
+    get, _ = bench.block_size_api()
+    before = get()
+    out = tmp_path / "bs.json"
+    assert bench.main(["hall", "--res", "48x32", "--rays", "primary,ao", "--spp2", "1", "--configs", "auto,baseline",
+                       "--block-sizes", "0,16", "--rounds", "1", "--repeats", "1", "--out", str(out)]) == 0
+    assert get() == before
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 2 * 2 * 2 and {r["block_size"] for r in rows} == {before, 16}
+    for ray_type in ("primary", "ao"):
+        hits = {(r["hits"], r["mitsuba_hits"]) for r in rows if r["ray_type"] == ray_type}
+        assert len(hits) == 1 and hits.pop()[0] > 0
+    assert all(r["ratio_to_mitsuba_default"] > 0 for r in rows)
+    with pytest.raises(SystemExit, match="power of two"):
+        bench.main(["hall", "--block-sizes", "0,100"])
