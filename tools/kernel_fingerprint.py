@@ -47,8 +47,11 @@ def combos():
         "triangle_fetch": ("gather", "texture"),
         "triangle_test": ("woop", "moller_trumbore", "watertight"),
     }
-    if "packet" in getattr(dk.TraversalConfig, "__dataclass_fields__", {}):
+    fields = getattr(dk.TraversalConfig, "__dataclass_fields__", {})
+    if "packet" in fields:
         space["packet"] = (1, 4, 8, 16)         # commits from before packets have per-ray kernels only
+    if "stack_top" in fields:
+        space["stack_top"] = (0, 3)             # the default and auto's on LLVM (cwbvh8 only)
     names = list(space)
     for values in itertools.product(*space.values()):
         flags = dict(zip(names, values))
