@@ -49,7 +49,8 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
                 ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
-                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg)
+                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg,
+                                             ordered=not any_hit)
         enter = (curLeaf >= 0) & (nodeAddr < 0)
         if enter:
             curLeaf = nodeAddr

@@ -40,10 +40,12 @@ def pop(stack, stackPtr):
     return stack[stackPtr], stackPtr - 1
 
 
-def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
+def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True, ordered=True):
     """(near, far, both, neither): the child to go to next, the one to push when both are
-    hit, and which of the two cases holds. The tests on vertices traverse with the
-    conservative box test (ray_box; precision.CONSERVATIVE_BOX_TESTS)."""
+    hit, and which of the two cases holds; ``ordered=False`` (an any-hit ray, whose first
+    hit ends it wherever it lies) takes the children in slot order instead of nearest first.
+    The tests on vertices traverse with the conservative box test (ray_box;
+    precision.CONSERVATIVE_BOX_TESTS)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
     n0 = fetch4(nodes, addr, active)
@@ -58,6 +60,8 @@ def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
     child0 = dr.reinterpret_array(Int32, n3.x)
     child1 = dr.reinterpret_array(Int32, n3.y)
     both = traverseChild0 & traverseChild1
+    if not ordered:
+        return dr.select(traverseChild0, child0, child1), child1, both, ~traverseChild0 & ~traverseChild1
     swap = both & (c1min < c0min)
     near = dr.select(traverseChild0 & ~swap, child0, child1)
     far = dr.select(swap, child0, child1)
@@ -65,10 +69,14 @@ def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True):
 
 
 @syntax
-def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg):
+def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg, ordered=True):
     """(nodeAddr, stackPtr) after visiting inner node ``nodeAddr``: on to the nearer hit
-    child with the farther one pushed, or the top of the stack when neither is hit."""
-    near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
+    child (``ordered=False``: the first in slot order) with the other one pushed, or the
+    top of the stack when neither is hit."""
+    if ordered:
+        near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
+    else:
+        near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg, ordered=False)
     if neither:
         nodeAddr, stackPtr = pop(stack, stackPtr)
     else:

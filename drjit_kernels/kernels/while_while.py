@@ -68,7 +68,8 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
                 ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
-                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg)
+                nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg,
+                                             ordered=not any_hit)
                 if cfg.postpone >= 1:
                     if (nodeAddr < 0) & (leafAddr >= 0):
                         leafAddr = nodeAddr
