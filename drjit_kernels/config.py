@@ -54,6 +54,9 @@ class TraversalConfig:
     stack_top: int = flag(0, (0, 1, 2, 3, 4), doc="stack entries a lane keeps in registers "
                           "above its local-memory stack (cwbvh8; 0: all in local memory, as the "
                           "paper's kernels)")
+    any_hit_order: str = flag("nearest", ("nearest", "slot", "farthest"), doc="which hit child an "
+                              "any-hit ray takes first: the nearest (the paper's kernels), the first "
+                              "slot, or the farthest")
     packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(while_while, either layout)")

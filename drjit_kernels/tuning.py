@@ -24,10 +24,12 @@ from .device import device_name
 #: in registers: AO 1.07-1.09x, diffuse 1.14-1.17x, per-ray camera rays 1.00-1.05x on an AVX2
 #: EPYC (results/llvm/stack_top.json), where each local-memory push is a scatter. CUDA: what
 #: ``travlab tune`` found on an H100 (results/cuda/tune.json), still the fastest at the full protocol in
-#: results/cuda/cwbvh8_variants.json: bvh2, the if-if loop with integer min/max.
+#: results/cuda/cwbvh8_variants.json: bvh2, the if-if loop with integer min/max. Both: any-hit
+#: rays take the farthest hit child first, which finds an occluder after fewer nodes (AO rays:
+#: results/llvm/any_hit_order_flag_ab.json, results/cuda/any_hit_order_flag_ab.json).
 DEFAULT_AUTO = {
-    "llvm": {"layout": "cwbvh8", "int_minmax": True, "stack_top": 3},
-    "cuda": {"loop": "if_if", "int_minmax": True},
+    "llvm": {"layout": "cwbvh8", "int_minmax": True, "stack_top": 3, "any_hit_order": "farthest"},
+    "cuda": {"loop": "if_if", "int_minmax": True, "any_hit_order": "farthest"},
 }
 
 

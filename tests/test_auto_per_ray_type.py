@@ -62,8 +62,8 @@ def test_bench_rows_resolve_auto_per_ray_type(fresh_cache, tmp_path):
     assert all(r["hit_agreement"] >= 0.999 for r in rows.values())
     from travlab.plugin.report import resolved_presets
     assert resolved_presets(json.loads(out.read_text())["runs"]) == [
-        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, packet=4; ao, diffuse rays layout=cwbvh8, "
-        "int_minmax=true, stack_top=3"]
+        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest, packet=4; ao, "
+        "diffuse rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest"]
 
 
 def test_integrator_traces_camera_rays_with_their_own_auto(fresh_cache):

@@ -19,6 +19,7 @@ from travlab.drjit_kernels.config import CHOICES, FIELDS, PRESETS, parse_config_
     ("stack_size", 1, "2 to 1024"),
     ("stack_size", 64.0, "2 to 1024"),
     ("stack_top", 5, "0, 1, 2, 3, 4"),
+    ("any_hit_order", "random", "nearest, slot, farthest"),
     ("fetch_threshold", 0.0, "0 < x <= 1"),
     ("fetch_threshold", 0.6, "warp vote"),
 ])

@@ -23,14 +23,17 @@ LOOPS = ("while_while", "if_if")
 TESTS = ("woop", "moller_trumbore", "watertight")
 CONFIGS = [dk.TraversalConfig(loop=loop, triangle_test=test) for loop in LOOPS for test in TESTS] + [
     dk.TraversalConfig(postpone=2, int_minmax=True),                       # the kepler kernel
-    dk.TraversalConfig(loop="if_if", persistent=True, int_minmax=True, triangle_test="watertight")]
+    dk.TraversalConfig(loop="if_if", persistent=True, int_minmax=True, triangle_test="watertight"),
+    dk.TraversalConfig(loop="if_if", int_minmax=True, any_hit_order="farthest")]            # CUDA's auto
 #: the compressed 8-wide layout, with every triangle test and both of its loops
 WIDE_CONFIGS = [
     dk.TraversalConfig(layout="cwbvh8"),
     dk.TraversalConfig(layout="cwbvh8", loop="if_if", int_minmax=True, triangle_test="moller_trumbore"),
     dk.TraversalConfig(layout="cwbvh8", persistent=True, int_minmax=True, triangle_test="watertight"),
     dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight"),
-    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3)]
+    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3),
+    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, any_hit_order="farthest"),   # LLVM's auto
+    dk.TraversalConfig(layout="cwbvh8", loop="if_if", any_hit_order="slot")]
 
 
 def configs_for(accel):

@@ -24,7 +24,11 @@ CONFIGS = [dk.TraversalConfig(layout=layout, loop=loop, triangle_test=test)
            for test in ("woop", "moller_trumbore", "watertight")]
 CONFIGS += [dk.TraversalConfig(persistent=True, int_minmax=True),
             dk.TraversalConfig(layout="cwbvh8", loop="if_if", persistent=True, int_minmax=True,
-                               triangle_test="watertight")]
+                               triangle_test="watertight"),
+            # the any-hit child orders, which an instance's frame changes for cwbvh8 (octant)
+            dk.TraversalConfig(loop="if_if", int_minmax=True, any_hit_order="farthest"),
+            dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, any_hit_order="farthest"),
+            dk.TraversalConfig(layout="cwbvh8", any_hit_order="slot")]
 
 
 def random_transforms(rng, n, offset, spread, shear=True):

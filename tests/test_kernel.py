@@ -32,7 +32,9 @@ def _configs():
         wide += [c.replace(node_fetch=node, triangle_fetch=tri) for c in wide[i:24:5]]
     # the stack's top in registers, on a sample of those
     wide += [c.replace(stack_top=1 + i % 4) for i, c in enumerate(wide[::3])]
-    return out + wide
+    # the any-hit child orders, on a sample of both layouts
+    orders = [c.replace(any_hit_order=("slot", "farthest")[i % 2]) for i, c in enumerate(out[::9] + wide[::7])]
+    return out + wide + orders
 
 
 ALL_CONFIGS = _configs()
@@ -43,10 +45,13 @@ CONFIGS = [dk.TraversalConfig(), dk.TraversalConfig(int_minmax=True),
            dk.TraversalConfig(postpone=1, persistent=True, triangle_fetch="texture"),
            dk.TraversalConfig(layout="cwbvh8", int_minmax=True),
            dk.TraversalConfig(layout="cwbvh8", loop="if_if", triangle_test="watertight", persistent=True),
-           dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3)]
+           dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3),
+           # auto's without a tuning result: LLVM's, CUDA's
+           dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, any_hit_order="farthest"),
+           dk.TraversalConfig(loop="if_if", int_minmax=True, any_hit_order="farthest")]
 LAYOUTS = ("bvh2", "cwbvh8")
-#: CONFIGS as parameters: the first and the first cwbvh8 ones in the quick loop, the rest slow.
-QUICK = (0, 5, 7)
+#: CONFIGS as parameters: the first, the first cwbvh8 ones and auto's in the quick loop, the rest slow.
+QUICK = (0, 5, 7, 8, 9)
 CONFIG_PARAMS = [pytest.param(c, marks=() if i in QUICK else pytest.mark.slow, id=f"cfg{i}")
                  for i, c in enumerate(CONFIGS)]
 
@@ -68,7 +73,7 @@ def check(v, f, o, d, tmin, tmax, cfg):
 
 @pytest.mark.parametrize("cfg", ALL_CONFIGS, ids=lambda c: f"{c.layout}-{c.loop}-p{c.postpone}-{c.triangle_test}"
                          f"-imm{int(c.int_minmax)}-pers{int(c.persistent)}-{c.node_fetch}-{c.triangle_fetch}"
-                         f"-top{c.stack_top}")
+                         f"-top{c.stack_top}-{c.any_hit_order}")
 @pytest.mark.slow
 def test_every_flag_combination(cfg):
     v, f = soup(5)
@@ -171,13 +176,13 @@ def test_layout_mismatch_and_inapplicable_flags_are_errors():
         dk.TraversalConfig(layout="bvh4")
 
 
-def _kernel_ir(acc, rays, cfg, stats=False):
+def _kernel_ir(acc, rays, cfg, stats=False, any_hit=False):
     import drjit as dr
     from travlab.drjit_kernels.trace import launch, prepare_rays
     p = prepare_rays(rays)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
         dr.kernel_history()
-        launch(acc, p, cfg, False, stats)
+        launch(acc, p, cfg, any_hit, stats)
         h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
     assert len(h) == 1, "launch() must be exactly one kernel"
     return h[0]["ir"].getvalue() if hasattr(h[0]["ir"], "getvalue") else str(h[0]["ir"])
@@ -210,6 +215,21 @@ def test_each_flag_changes_the_cwbvh8_kernel():
                    {"triangle_test": "watertight"}, {"stack_size": 32}, {"persistent": True},
                    {"node_fetch": "texture"}, {"triangle_fetch": "texture"}, {"stack_top": 1}, {"stack_top": 3}):
         assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_any_hit_order_changes_the_any_hit_kernel_only(layout):
+    """Each any_hit_order is its own any-hit kernel; the closest-hit kernel never sees it."""
+    v, f = soup(3, m=100)
+    o, d = rays(3, 256, v)
+    acc = dk.pack(dk.build(v, f, cache=False), layout=layout)
+    r = dk.Rays.from_numpy(o, d)
+    base = dk.TraversalConfig(layout=layout)
+    orders = ("nearest", "slot", "farthest")
+    any_ir = {x: _kernel_ir(acc, r, base.replace(any_hit_order=x), any_hit=True) for x in orders}
+    assert len(set(any_ir.values())) == 3
+    closest = {_kernel_ir(acc, r, base.replace(any_hit_order=x)) for x in orders}
+    assert len(closest) == 1
 
 
 @pytest.mark.parametrize("cfg", CONFIGS[:3] + CONFIGS[-3:])

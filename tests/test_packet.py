@@ -96,3 +96,21 @@ def test_packets_refuse_analytic_primitives():
     o, d = rays(35, 64, v)
     with pytest.raises(ValueError, match="packet=4 traces triangle-only scenes; this one has analytic"):
         dk.trace(acc, dk.Rays.from_numpy(o, d), "baseline:packet=4")
+
+
+@pytest.mark.parametrize("order", ["slot", "farthest"])
+@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
+def test_packet_any_hit_in_every_child_order(layout, order):
+    """any_hit_order in packets (the first active ray's order): occlusion as the per-ray
+    kernel's closest hits say, and nothing before the closest hit."""
+    v, f = scene("soup")
+    o, d = rays(104, 2003, v)
+    d[200:264] *= np.array([-1.0, 1.0, -1.0], np.float32)   # packets whose rays' octants differ
+    acc = dk.pack(dk.build(v, f, cache=False), layout)
+    per_ray = dk.trace(acc, dk.Rays.from_numpy(o, d), f"baseline:layout={layout}").numpy()
+    with_t = dk.Rays.from_numpy(o, d, 0.0, np.where(per_ray["hit"], per_ray["t"] * 0.999, 1.0))
+    for K in (4, 8):
+        cfg = f"baseline:layout={layout}:packet={K}:any_hit_order={order}"
+        a = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg, any_hit=True).numpy()
+        assert np.array_equal(a["hit"], per_ray["hit"]) and a["hit"].sum() > 50
+        assert not dk.trace(acc, with_t, cfg, any_hit=True).numpy()["hit"][per_ray["hit"]].any()

@@ -70,6 +70,7 @@ def test_float_planes_refuse_a_mismatched_layout():
 def test_kernel_fingerprint_covers_packets_and_the_stack_top():
     configs = list(tool("kernel_fingerprint").combos())
     assert {(c.layout, c.stack_top) for c in configs} == {("bvh2", 0), ("cwbvh8", 0), ("cwbvh8", 3)}
+    assert {c.any_hit_order for c in configs if c.packet > 1} == {"nearest", "slot", "farthest"}
     packets = {(c.layout, c.packet) for c in configs if c.packet > 1}
     assert packets == {(layout, k) for layout in ("bvh2", "cwbvh8") for k in (4, 8, 16)}
     assert all(c.loop == "while_while" and not c.persistent and not c.postpone for c in configs if c.packet > 1)

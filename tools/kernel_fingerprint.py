@@ -52,6 +52,8 @@ def combos():
         space["packet"] = (1, 4, 8, 16)         # commits from before packets have per-ray kernels only
     if "stack_top" in fields:
         space["stack_top"] = (0, 3)             # the default and auto's on LLVM (cwbvh8 only)
+    if "any_hit_order" in fields:
+        space["any_hit_order"] = ("nearest", "slot", "farthest")
     names = list(space)
     for values in itertools.product(*space.values()):
         flags = dict(zip(names, values))

@@ -25,7 +25,7 @@ from ..layout.fetch import fetch4
 from .inputs import kernel_inputs
 from .instance import enter_instance
 from .lane_state import LevelState, begin, refill, results
-from .node_cwbvh8 import new_stack, new_top, pop, push, ray_octant_inverse, start, visit_wide_node
+from .node_cwbvh8 import child_order, new_stack, new_top, pop, push, start, visit_wide_node
 from .syntax import syntax
 from .triangle import instance_reference, intersect_record
 
@@ -88,10 +88,11 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     if_if = cfg.loop == "if_if"
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_wide_node)
     instanced = instances is not None
+    order = cfg.any_hit_order if any_hit else "nearest"
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
     top = new_top(cfg, dr.width(alive))
-    nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
+    nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, order)
     lvl = LevelState.top(ray) if instanced else None
 
     while alive:
@@ -99,7 +100,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
             if ~busy:
                 work, alive, ray, hitT, hitAddr, count = refill(rays, work, hitT, hitAddr, count,
                                                                 cfg, stats, lvl.hitInst if instanced else None)
-                nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, any_hit and not instanced)
+                nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv = start(ray, order)
                 lvl = LevelState.top(ray) if instanced else lvl
 
         # Next node: the highest inner-child bit of the node group.
@@ -146,7 +147,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if instanced:
             if entering:
                 stackPtr, top, nodeBase, nodeBits, triBits, ray, octinv, lvl = enter(
-                    instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, restBits, lvl, cfg)
+                    instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, restBits, lvl, cfg, order)
 
         if (nodeBits <= NO_INNER) & (triBits == 0):
             if stackPtr > 0:
@@ -158,7 +159,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if instanced:
             if popped & (nodeBits == 0) & (nodeBase == INSTANCE_EXIT_BASE):      # back to the top level
                 ray, lvl = lvl.world, lvl.replace(inst=Int32(-1))
-                octinv = ray_octant_inverse(ray.idir)
+                octinv = child_order(ray.idir, order, dr.width(octinv))
             if popped & (nodeBits != 0) & (nodeBits <= NO_INNER):               # the rest of a triangle group
                 triBase, triBits, nodeBits = nodeBase, nodeBits, UInt32(0)
         if stats:
@@ -175,10 +176,10 @@ INSTANCE_EXIT_BASE = 0xFFFFFFFF
 
 
 @syntax
-def enter(instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, triBits, lvl, cfg):
+def enter(instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, triBits, lvl, cfg, order):
     """Enter instance ``index``: push the rest of the node group, the rest of the triangle
     group and the exit entry; returns (stackPtr, top, nodeBase, nodeBits, triBits, ray,
-    octinv, lvl) at the group tree's root."""
+    octinv, lvl) at the group tree's root, octinv for ``order`` in the group's frame."""
     UInt32 = backend().UInt32
     if nodeBits > NO_INNER:
         stackPtr, top = push(stack, stackPtr, top, nodeBase, nodeBits)
@@ -186,5 +187,6 @@ def enter(instances, index, stack, stackPtr, top, nodeBase, nodeBits, triBase, t
         stackPtr, top = push(stack, stackPtr, top, triBase, triBits)
     stackPtr, top = push(stack, stackPtr, top, UInt32(INSTANCE_EXIT_BASE), UInt32(0))
     root, ray = enter_instance(instances, index, lvl.world, cfg)
-    return (stackPtr, top, UInt32(root), UInt32(ROOT_GROUP), UInt32(0), ray, ray_octant_inverse(ray.idir),
+    octinv = child_order(ray.idir, order, dr.width(stackPtr))
+    return (stackPtr, top, UInt32(root), UInt32(ROOT_GROUP), UInt32(0), ray, octinv,
             lvl.replace(inst=backend().Int32(index)))

@@ -26,6 +26,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
     t = backend()
     Int32, UInt32 = t.Int32, t.UInt32
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
+    order = cfg.any_hit_order if any_hit else "nearest"
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
@@ -50,7 +51,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
                 nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg,
-                                             ordered=not any_hit)
+                                             order=order)
         enter = (curLeaf >= 0) & (nodeAddr < 0)
         if enter:
             curLeaf = nodeAddr

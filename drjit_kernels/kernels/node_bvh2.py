@@ -40,12 +40,12 @@ def pop(stack, stackPtr):
     return stack[stackPtr], stackPtr - 1
 
 
-def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True, ordered=True):
+def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True, order="nearest"):
     """(near, far, both, neither): the child to go to next, the one to push when both are
-    hit, and which of the two cases holds; ``ordered=False`` (an any-hit ray, whose first
-    hit ends it wherever it lies) takes the children in slot order instead of nearest first.
-    The tests on vertices traverse with the conservative box test (ray_box;
-    precision.CONSERVATIVE_BOX_TESTS)."""
+    hit, and which of the two cases holds. ``order`` (TraversalConfig.any_hit_order, for an
+    any-hit ray, whose first hit ends it wherever it lies): the nearer child first, the
+    first slot, or the farther one. The tests on vertices traverse with the conservative box
+    test (ray_box; precision.CONSERVATIVE_BOX_TESTS)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
     n0 = fetch4(nodes, addr, active)
@@ -60,23 +60,23 @@ def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True, ordered=True):
     child0 = dr.reinterpret_array(Int32, n3.x)
     child1 = dr.reinterpret_array(Int32, n3.y)
     both = traverseChild0 & traverseChild1
-    if not ordered:
+    if order == "slot":
         return dr.select(traverseChild0, child0, child1), child1, both, ~traverseChild0 & ~traverseChild1
-    swap = both & (c1min < c0min)
+    swap = both & ((c1min > c0min) if order == "farthest" else (c1min < c0min))
     near = dr.select(traverseChild0 & ~swap, child0, child1)
     far = dr.select(swap, child0, child1)
     return near, far, both, ~traverseChild0 & ~traverseChild1
 
 
 @syntax
-def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg, ordered=True):
-    """(nodeAddr, stackPtr) after visiting inner node ``nodeAddr``: on to the nearer hit
-    child (``ordered=False``: the first in slot order) with the other one pushed, or the
-    top of the stack when neither is hit."""
-    if ordered:
+def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg, order="nearest"):
+    """(nodeAddr, stackPtr) after visiting inner node ``nodeAddr``: on to the hit child that
+    ``order`` puts first (visit_node) with the other one pushed, or the top of the stack
+    when neither is hit."""
+    if order == "nearest":
         near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
     else:
-        near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg, ordered=False)
+        near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg, order=order)
     if neither:
         nodeAddr, stackPtr = pop(stack, stackPtr)
     else:

@@ -40,20 +40,16 @@ def new_top(cfg, lanes: int) -> tuple:
     return tuple(dr.zeros(backend().UInt32, lanes) for _ in range(2 * cfg.stack_top))
 
 
-def start(ray, unordered: bool = False):
+def start(ray, order: str = "nearest"):
     """(nodeBase, nodeBits, triBase, triBits, stackPtr, busy, octinv) of a lane at the root
-    of ``ray`` (the root as the only hit inner child); an invalid ray starts with nothing
-    to do. With ``unordered`` (an any-hit ray, whose first hit ends it wherever it lies),
-    octinv is the slot order itself as a literal: the ray takes a node group's children in
-    slot order, not nearest first, which saves the octant's xor at every child and a register
-    of loop state (AO rays on an AVX2 EPYC: 1.13x / 1.06x on sibenik / crytek_sponza's device
-    SBVH trees, 1.01-1.04x on binned SAH ones; results/llvm/any_hit_order_ab.json)."""
+    of ``ray`` (the root as the only hit inner child), octinv for ``order`` (child_order);
+    an invalid ray starts with nothing to do."""
     UInt32 = backend().UInt32
     L = dr.width(ray.valid)
     zero = dr.zeros(UInt32, L)
     return (zero, dr.select(ray.valid, UInt32(ROOT_GROUP), 0), dr.zeros(UInt32, L),
             dr.zeros(UInt32, L), dr.zeros(UInt32, L), backend().Bool(ray.valid),
-            dr.zeros(UInt32, L) if unordered else ray_octant_inverse(ray.idir))
+            child_order(ray.idir, order, L))
 
 
 def push(stack, stackPtr, top, nodeBase, nodeBits):
@@ -103,14 +99,29 @@ def _pop_cached(stack, stackPtr, top):
     return top[0], top[1], stackPtr, tuple(top[2:]) + (deeperBase, deeperBits)
 
 
-def ray_octant_inverse(idir):
-    """``octinv`` = 7 - octant, octant bits set where the ray goes negative (x: 4, y: 2,
-    z: 1). The sign is read from idir, which is what the slab test sees (a -0.0
-    direction component has a negative idir)."""
+def ray_octant(idir):
+    """The ray's octant: bits set where it goes negative (x: 4, y: 2, z: 1). The sign is
+    read from idir, which is what the slab test sees (a -0.0 direction component has a
+    negative idir)."""
     UInt32 = backend().UInt32
-    octant = (dr.select(idir.x < 0.0, UInt32(4), 0) | dr.select(idir.y < 0.0, UInt32(2), 0)
-              | dr.select(idir.z < 0.0, UInt32(1), 0))
-    return 7 - octant
+    return (dr.select(idir.x < 0.0, UInt32(4), 0) | dr.select(idir.y < 0.0, UInt32(2), 0)
+            | dr.select(idir.z < 0.0, UInt32(1), 0))
+
+
+def ray_octant_inverse(idir):
+    """``octinv`` = 7 - octant: taking a node group's highest bit first visits the child
+    slots nearest first along the ray."""
+    return 7 - ray_octant(idir)
+
+
+def child_order(idir, order: str, lanes: int):
+    """``octinv`` for TraversalConfig.any_hit_order (an any-hit ray ends at its first hit
+    wherever it lies, so any order is correct): ``nearest``, ray_octant_inverse; ``slot``, 0 as
+    a literal (no octant xor at any child, one register less of loop state); ``farthest``,
+    the octant itself, which reverses the nearest order."""
+    if order == "slot":
+        return dr.zeros(backend().UInt32, lanes)
+    return ray_octant(idir) if order == "farthest" else ray_octant_inverse(idir)
 
 
 class WideWords(NamedTuple):

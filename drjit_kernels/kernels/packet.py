@@ -115,6 +115,10 @@ def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
     lanes, ray, hitT, hitAddr, active = packet_rays(rays, cfg)
     conservative = cfg.triangle_test in CONSERVATIVE_BOX_TESTS
     anyActive = any_of(active)
+    # Whether the second child goes first, from the first active ray's entry distances
+    # (TraversalConfig.any_hit_order for any-hit rays).
+    child1_first = {"nearest": lambda k0, k1: k1 < k0, "farthest": lambda k0, k1: k1 > k0,
+                    "slot": lambda k0, k1: False}[cfg.any_hit_order if any_hit else "nearest"]
 
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
@@ -152,7 +156,7 @@ def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
             child0 = dr.reinterpret_array(Int32, n3.x)
             child1 = dr.reinterpret_array(Int32, n3.y)
             both = hit0 & hit1
-            swap = both & (key1 < key0)
+            swap = both & child1_first(key0, key1)
             if ~hit0 & ~hit1:
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:

@@ -23,17 +23,19 @@ from ..layout.cwbvh8 import ROOT_GROUP
 from ..layout.fetch import fetch4
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
-from .node_cwbvh8 import child_hits, decode_for_ray, fetch_wide_words, new_stack, new_top, pop, ray_octant_inverse, \
+from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, pop, \
     visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .syntax import syntax
 
 
-def packet_octant_inverse(ray, active):
-    """ray_octant_inverse of each lane's first active ray."""
-    octinv = ray_octant_inverse(ray[-1].idir)
+def packet_octant_inverse(ray, active, order: str = "nearest"):
+    """child_order of each lane's first active ray."""
+    if order == "slot":
+        return child_order(ray[0].idir, order, dr.width(active[0]))
+    octinv = child_order(ray[-1].idir, order, dr.width(active[0]))
     for r, a in zip(reversed(ray[:-1]), reversed(active[:-1])):
-        octinv = dr.select(a, ray_octant_inverse(r.idir), octinv)
+        octinv = dr.select(a, child_order(r.idir, order, dr.width(a)), octinv)
     return octinv
 
 
@@ -48,7 +50,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     lanes, ray, hitT, hitAddr, active = packet_rays(rays, cfg)
     anyActive = any_of(active)
 
-    octinv = packet_octant_inverse(ray, active)
+    octinv = packet_octant_inverse(ray, active, cfg.any_hit_order if any_hit else "nearest")
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
     top = new_top(cfg, lanes)

@@ -43,6 +43,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
     apply: a parked leaf would have to remember its level.)"""
     Int32, UInt32 = backend().Int32, backend().UInt32
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
+    order = cfg.any_hit_order if any_hit else "nearest"
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
@@ -69,7 +70,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
                 nodeAddr, stackPtr = pop(stack, stackPtr)
             else:
                 nodeAddr, stackPtr = descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg,
-                                             ordered=not any_hit)
+                                             order=order)
                 if cfg.postpone >= 1:
                     if (nodeAddr < 0) & (leafAddr >= 0):
                         leafAddr = nodeAddr
