@@ -26,7 +26,7 @@ from .device import device_name
 #: ``travlab tune`` found on an H100 (results/cuda/tune.json), still the fastest at the full protocol in
 #: results/cuda/cwbvh8_variants.json: bvh2, the if-if loop with integer min/max. Both: any-hit
 #: rays take the farthest hit child first, which finds an occluder after fewer nodes (AO rays:
-#: results/llvm/any_hit_order_flag_ab.json, results/cuda/any_hit_order_flag_ab.json).
+#: results/llvm/any_hit_order_flag.json, results/cuda/any_hit_order_flag.json).
 DEFAULT_AUTO = {
     "llvm": {"layout": "cwbvh8", "int_minmax": True, "stack_top": 3, "any_hit_order": "farthest"},
     "cuda": {"loop": "if_if", "int_minmax": True, "any_hit_order": "farthest"},
