@@ -7,7 +7,7 @@ one traversal decision per step.
 At an inner node each of the K rays tests both child boxes against its own t interval
 (its closest hit so far: a ray whose bound excludes a box does not count for it); the
 packet goes into a child that any active ray hits, the nearer first as the first active
-ray sees them, and pushes the other. At a leaf every record is fetched once and tested
+ray sees them (any-hit rays: as TraversalConfig.any_hit_order says), and pushes the other. At a leaf every record is fetched once and tested
 against all K rays. Any-hit: a ray that has found its hit drops out, and the packet ends
 when none is left. Per-ray hitT, hit records and (from trace.finish_hits) ids, u, v are
 those of per-ray traversal; counters are the packet's, charged to each of its rays, plus
