@@ -107,6 +107,11 @@ class TraversalConfig:
     def flags(self) -> dict:
         return dataclasses.asdict(self)
 
+    def traversal_order(self, any_hit: bool) -> str:
+        """The order a kernel takes a node's hit children in: ``any_hit_order`` for any-hit
+        rays; closest-hit rays always nearest first (their hitT culls what lies behind)."""
+        return self.any_hit_order if any_hit else "nearest"
+
     def replace(self, **changes) -> "TraversalConfig":
         unknown = set(changes) - set(FIELDS)
         if unknown:

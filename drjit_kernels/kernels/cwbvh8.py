@@ -88,7 +88,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     if_if = cfg.loop == "if_if"
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_wide_node)
     instanced = instances is not None
-    order = cfg.any_hit_order if any_hit else "nearest"
+    order = cfg.traversal_order(any_hit)
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
     top = new_top(cfg, dr.width(alive))

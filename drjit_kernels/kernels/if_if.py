@@ -26,7 +26,7 @@ def trace_if_if(accel, rays, cfg, any_hit: bool, stats: bool):
     t = backend()
     Int32, UInt32 = t.Int32, t.UInt32
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
-    order = cfg.any_hit_order if any_hit else "nearest"
+    order = cfg.traversal_order(any_hit)
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)

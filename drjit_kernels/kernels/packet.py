@@ -118,7 +118,7 @@ def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
     # Whether the second child goes first, from the first active ray's entry distances
     # (TraversalConfig.any_hit_order for any-hit rays).
     child1_first = {"nearest": lambda k0, k1: k1 < k0, "farthest": lambda k0, k1: k1 > k0,
-                    "slot": lambda k0, k1: False}[cfg.any_hit_order if any_hit else "nearest"]
+                    "slot": lambda k0, k1: False}[cfg.traversal_order(any_hit)]
 
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)

@@ -6,11 +6,11 @@ is fetched once per packet and its header decoded once; each active ray tests th
 child boxes against its own t interval, and the packet's node group and triangle group
 are the union of its rays' hits. Children are ordered by the octant of the packet's
 first active ray (any-hit rays: in the order TraversalConfig.any_hit_order names; the order
-decides only which child comes first, never which are visited). Each triangle of the group is fetched once and tested against every active ray;
-a ray whose t bound excludes a child did not add it, but tests its triangles when another
-ray did, which cannot change its closest hit (the test keeps t inside the ray's own
-interval). Any-hit: a ray that has found its hit drops out; the packet ends when none is
-left. Counters as in packet.py, ``packet_rays`` counting the active rays that hit each
+decides only which child comes first, never which are visited). Each triangle of the group
+is fetched once and tested against every active ray; a ray whose t bound excludes a child
+did not add it, but tests its triangles when another ray did, which cannot change its
+closest hit (the test keeps t inside the ray's own interval). Any-hit: a ray that has found
+its hit drops out; the packet ends when none is left. Counters as in packet.py, ``packet_rays`` counting the active rays that hit each
 visited node (any of its children).
 """
 
@@ -50,7 +50,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     lanes, ray, hitT, hitAddr, active = packet_rays(rays, cfg)
     anyActive = any_of(active)
 
-    octinv = packet_child_order(ray, active, cfg.any_hit_order if any_hit else "nearest")
+    octinv = packet_child_order(ray, active, cfg.traversal_order(any_hit))
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
     top = new_top(cfg, lanes)

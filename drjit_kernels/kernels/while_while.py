@@ -43,7 +43,7 @@ def trace_while_while(accel, rays, cfg, any_hit: bool, stats: bool):
     apply: a parked leaf would have to remember its level.)"""
     Int32, UInt32 = backend().Int32, backend().UInt32
     nodes, buf, visit, prims, instances = kernel_inputs(accel, cfg, visit_node)
-    order = cfg.any_hit_order if any_hit else "nearest"
+    order = cfg.traversal_order(any_hit)
     instanced = instances is not None
     stack = new_stack(cfg)
     work, alive, ray, hitT, hitAddr, count = begin(rays, cfg, stats, instanced)
