@@ -1,8 +1,8 @@
 """The measurement tools' own kernels and coverage: tools/cwbvh8_variants.py's uncompressed
 8-wide node hits what the quantised node and brute force hit (its numbers go into result
 files), tools/kernel_fingerprint.py covers the packet kernels, tools/kernel_hashes.py's hashes are
-stable, tools/compaction_bound.py counts what packets pay, and tools/block_size_bench.py keeps
-the hits at every block size."""
+stable, tools/compaction_bound.py counts what packets pay, tools/block_size_bench.py keeps
+the hits at every block size, and tools/jit_profile.py sorts instructions and finds the kernel."""
 
 from __future__ import annotations
 
@@ -160,3 +160,57 @@ def test_block_size_bench_times_both_sides_at_each_block_size(tmp_path):
     assert all(r["ratio_to_mitsuba_default"] > 0 for r in rows)
     with pytest.raises(SystemExit, match="power of two"):
         bench.main(["hall", "--block-sizes", "0,100"])
+
+
+@pytest.mark.parametrize("ins, cls", [
+    ("vfmadd231ps %zmm1,%zmm2,%zmm3", "fma"),
+    ("vfmadd213ps 0x40(%rsp),%zmm2,%zmm3", "fma"),          # a reload folded into the FMA
+    ("vmovaps %zmm3,0x2180(%rsp)", "spill_store"),
+    ("vmovdqa64 0x80(%rsp),%zmm7", "spill_load"),
+    ("kmovw %k1,0x10(%rsp)", "spill_store"),
+    ("vmovups (%rax,%rcx,4),%ymm0", "load"),
+    ("vbroadcastss 0x10(%rdi),%zmm4", "load"),
+    ("vmaskmovps %ymm1,%ymm2,(%rax)", "store"),
+    ("vpgatherdd (%rax,%zmm1,4),%zmm2{%k1}", "gather"),
+    ("vpminsd %zmm1,%zmm2,%zmm3", "minmax"),
+    ("vcmpltps %zmm1,%zmm2,%k1", "compare_mask"),
+    ("kortestw %k1,%k1", "compare_mask"),
+    ("vblendvps %ymm8,%ymm1,%ymm10,%ymm6", "blend_select"),
+    ("vcvtdq2ps %zmm1,%zmm2", "convert"),
+    ("vpshufb %zmm0,%zmm9,%zmm11", "shuffle"),
+    ("vpextrq $0x1,%xmm1,%rax", "vector_gpr"),
+    ("vpsrld $0x18,%zmm6,%zmm6", "int_logic_shift"),
+    ("vmulps %zmm1,%zmm2,%zmm3", "float_arith"),
+    ("vmovaps %zmm1,%zmm2", "reg_move"),
+    ("xor %eax,%eax", "scalar"),
+    ("jne 0x7f00", "branch"),
+])
+def test_jit_profile_classifies_instructions(ins, cls):
+    """tools/jit_profile.py's instruction classes, on AT&T syntax as objdump writes it."""
+    mnemonic, _, operands = ins.partition(" ")
+    assert tool("jit_profile").classify(mnemonic, operands) == cls
+
+
+@pytest.mark.slow
+def test_jit_profile_samples_the_trace_kernel(tmp_path):
+    """tools/jit_profile.py on a small scene: most samples land in the JIT kernels, the trace
+    kernel is found with its stack frame, the threads' utilisation is a fraction, and a --raw
+    capture analysed again gives the same classes."""
+    import json
+    import shutil
+    if not (shutil.which("cc") or shutil.which("gcc")) or not shutil.which("objdump"):
+        pytest.skip("no C compiler or objdump for tools/jit_profile.py")
+    prof = tool("jit_profile")
+    out, raw, again = tmp_path / "p.json", tmp_path / "raw.json", tmp_path / "again.json"
+    assert prof.main(["hall", "--res", "256x192", "--configs", "baseline:layout=cwbvh8:packet=4", "--seconds", "1",
+                      "--raw", str(raw), "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["intersector"] for r in rows] == ["mitsuba", "baseline:layout=cwbvh8:packet=4"]
+    mine = rows[1]
+    assert mine["samples"] > 20 and mine["where"].get("jit kernels", 0) > 0.1, mine["where"]
+    assert any(k.startswith("libembree") for k in rows[0]["where"]), rows[0]["where"]
+    kernel = mine["trace_kernel"]
+    assert kernel["instructions"] > 200 and kernel["stack_frame_bytes"] > 0, kernel
+    assert 0 < mine["thread_utilisation"] <= 1.2 and abs(sum(mine["jit_classes"].values()) - 1) < 1e-3
+    assert prof.main(["--from-raw", str(raw), "--out", str(again)]) == 0
+    assert [r["jit_classes"] for r in json.loads(again.read_text())["rows"]] == [r["jit_classes"] for r in rows]
