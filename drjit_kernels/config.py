@@ -42,10 +42,12 @@ class TraversalConfig:
                                   "this share of lanes have work (only 1.0: no warp vote)")
     int_minmax: bool = flag(False, (False, True), doc="integer min/max on float bits in the "
                             "slab test (the VMIN/VMAX analogue)")
-    node_fetch: str = flag("gather", ("gather", "texture"),
-                           doc="node data through plain gathers or the texture unit")
-    triangle_fetch: str = flag("gather", ("gather", "texture"),
-                               doc="triangle data through plain gathers or the texture unit")
+    node_fetch: str = flag("gather", ("gather", "texture", "words"),
+                           doc="node data through float4 gathers, 32-bit gathers (words) or the "
+                           "texture unit")
+    triangle_fetch: str = flag("gather", ("gather", "texture", "words"),
+                               doc="triangle data through float4 gathers, 32-bit gathers (words) "
+                               "or the texture unit")
     triangle_test: str = flag("auto", ("auto", "woop", "moller_trumbore", "watertight"),
                               doc="ray-triangle test; auto: woop where its error bound is small "
                               "for the scene, else moller_trumbore (README, Limits)")

@@ -31,6 +31,7 @@ TRACE = textwrap.dedent("""
     for spec in ("baseline", "baseline:loop=if_if:int_minmax=true", "kepler:persistent=true",
                  "baseline:layout=cwbvh8:int_minmax=true", "baseline:layout=cwbvh8:loop=if_if",
                  "baseline:node_fetch=texture:triangle_fetch=texture",
+                 "baseline:node_fetch=words:triangle_fetch=words",
                  "baseline:triangle_test=watertight"):
         cfg = parse_config_spec(spec)
         h = dk.trace(dk.pack(bvh, layout=cfg.layout), dk.Rays.from_numpy(o, d), cfg).numpy()

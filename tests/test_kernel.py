@@ -22,13 +22,15 @@ def _configs():
         out.append(dk.TraversalConfig(loop=loop, postpone=postpone, triangle_test=test,
                                       int_minmax=imm, persistent=persistent))
     # the fetch paths, on a sample of the rest
-    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
+    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"),
+                                     ("words", "words"), ("words", "texture"))):
         for base in out[i::7]:
             out.append(base.replace(node_fetch=node, triangle_fetch=tri))
     # the compressed 8-wide layout: every flag that applies to it
     wide = [c.replace(layout="cwbvh8") for c in out if c.postpone == 0 and c.node_fetch == "gather"
             and c.triangle_fetch == "gather"]
-    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"))):
+    for i, (node, tri) in enumerate((("texture", "gather"), ("gather", "texture"), ("texture", "texture"),
+                                     ("words", "gather"), ("gather", "words"))):
         wide += [c.replace(node_fetch=node, triangle_fetch=tri) for c in wide[i:24:5]]
     # the stack's top in registers, on a sample of those
     wide += [c.replace(stack_top=1 + i % 4) for i, c in enumerate(wide[::3])]
@@ -198,7 +200,7 @@ def test_each_flag_changes_the_kernel_and_stats_are_free_when_off():
     for change in ({"loop": "if_if"}, {"postpone": 1}, {"postpone": 2}, {"int_minmax": True},
                    {"triangle_test": "moller_trumbore"}, {"triangle_test": "watertight"},
                    {"stack_size": 32}, {"persistent": True}, {"node_fetch": "texture"},
-                   {"triangle_fetch": "texture"}):
+                   {"triangle_fetch": "texture"}, {"node_fetch": "words"}, {"triangle_fetch": "words"}):
         assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
     assert _kernel_ir(acc, r, base, stats=True) != ir
     assert _kernel_ir(acc, r, base) == ir
@@ -213,7 +215,8 @@ def test_each_flag_changes_the_cwbvh8_kernel():
     ir = _kernel_ir(acc, r, base)
     for change in ({"loop": "if_if"}, {"int_minmax": True}, {"triangle_test": "moller_trumbore"},
                    {"triangle_test": "watertight"}, {"stack_size": 32}, {"persistent": True},
-                   {"node_fetch": "texture"}, {"triangle_fetch": "texture"}, {"stack_top": 1}, {"stack_top": 3}):
+                   {"node_fetch": "texture"}, {"triangle_fetch": "texture"}, {"node_fetch": "words"},
+                   {"triangle_fetch": "words"}, {"stack_top": 1}, {"stack_top": 3}):
         assert _kernel_ir(acc, r, base.replace(**change)) != ir, change
 
 

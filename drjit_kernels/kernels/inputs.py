@@ -9,7 +9,7 @@ from .triangle import record_buffer
 
 
 class KernelInputs(NamedTuple):
-    nodes: object        # the node buffer (Float, or a TextureBuffer for node_fetch="texture")
+    nodes: object        # the node buffer (Float; a WordBuffer or TextureBuffer for node_fetch="words" / "texture")
     buf: object          # the primitive records the triangle test reads (Woop rows or vertices)
     visit: object        # the node visit: the layout's own unless the accel carries another
     prims: object        # analytic records; None: triangles only, and the triangle-only kernel

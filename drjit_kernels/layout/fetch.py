@@ -1,8 +1,11 @@
 """Where the kernels read node and triangle data from: plain gathers, or the texture unit.
 
-``gather``: one packet load of a float4 (``dr.gather(Array4f, buf, i)``). ``texture``: the
-same float4 through a 2D nearest-filtered float4 texture (a hardware texture on CUDA, as
-the 2012 kernels' ``tex1Dfetch``; on LLVM Dr.Jit evaluates the same lookup in software).
+``gather``: one packet load of a float4 (``dr.gather(Array4f, buf, i)``: on LLVM, a 16-byte
+load per SIMD lane and a transpose; on CUDA, one 128-bit load). ``words``: the float4 as four
+32-bit gathers (on x86, four gather instructions across the SIMD lanes; on CUDA, four 32-bit
+loads). ``texture``: the same float4 through a 2D nearest-filtered float4 texture (a hardware
+texture on CUDA, as the 2012 kernels' ``tex1Dfetch``; on LLVM Dr.Jit evaluates the same lookup
+in software).
 Texels are laid out row by row in a power-of-two grid, so texel centres are exact in
 float32, and nearest filtering returns each texel's bits unchanged (child indices and the
 leaf terminator are integer bit patterns).
@@ -47,9 +50,20 @@ def texture_buffer(array4: np.ndarray) -> TextureBuffer:
     return TextureBuffer(tex, width, height, n)
 
 
+class WordBuffer:
+    """A Float buffer of float4s that fetch4 reads a 32-bit word at a time (``words``). A
+    plain class, as TextureBuffer."""
+    __slots__ = ("buf",)
+
+    def __init__(self, buf):
+        self.buf = buf
+
+
 def fetch4(source, index, active=True):
-    """The float4 at ``index`` (UInt32) of a Float buffer or a TextureBuffer."""
+    """The float4 at ``index`` (UInt32) of a Float buffer, a WordBuffer or a TextureBuffer."""
     t = backend()
+    if isinstance(source, WordBuffer):
+        return t.Array4f(*(dr.gather(t.Float, source.buf, index * 4 + c, active) for c in range(4)))
     if isinstance(source, TextureBuffer):
         x = t.Float(index & (source.width - 1)) + 0.5
         y = t.Float(index >> int(np.log2(source.width))) + 0.5
@@ -64,16 +78,20 @@ class FetchSources:
     a kernel of a given TraversalConfig reads them through."""
 
     def sources(self, cfg):
-        """(nodes, tris, verts): Float buffers, or TextureBuffers for node_fetch /
-        triangle_fetch = "texture" (made once, on demand)."""
+        """(nodes, tris, verts): Float buffers, WordBuffers for node_fetch / triangle_fetch
+        = "words", or TextureBuffers for "texture" (made once, on demand)."""
         def tex(name):
             if self._textures is None:
                 self._textures = {}
             if name not in self._textures:
                 self._textures[name] = texture_buffer(np.array(getattr(self, name)).reshape(-1, 4))
             return self._textures[name]
+        def source(name, fetch):
+            if fetch == "texture":
+                return tex(name)
+            return WordBuffer(getattr(self, name)) if fetch == "words" else getattr(self, name)
         woop = cfg.triangle_test == "woop"
-        nodes = tex("nodes") if cfg.node_fetch == "texture" else self.nodes
-        tris = tex("tris") if cfg.triangle_fetch == "texture" and woop else self.tris
-        verts = tex("verts") if cfg.triangle_fetch == "texture" and not woop else self.verts
+        nodes = source("nodes", cfg.node_fetch)
+        tris = source("tris", cfg.triangle_fetch) if woop else self.tris
+        verts = self.verts if woop else source("verts", cfg.triangle_fetch)
         return nodes, tris, verts
