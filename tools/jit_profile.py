@@ -62,6 +62,9 @@ _MOVE = re.compile(r"^v?(p?maskmov[a-z]*|mov(aps|apd|ups|upd|dqa|dqu|dqa32|dqa64
                    r"ntdq|ntps|lps|hps|lpd|hpd))$")
 _GPR = re.compile(r"^v?(movd|movq|pextr[bwdq]|pinsr[bwdq]|movmskp[sd]|pmovmskb|extractps)$")
 _BRANCH = re.compile(r"^(j[a-z]+|call|ret|loop)")
+#: the classes decided by the mnemonic alone, in the order they are tried.
+_BY_MNEMONIC = ((_FMA, "fma"), (_MINMAX, "minmax"), (_CMP, "compare_mask"), (_BLEND, "blend_select"),
+                (_CONVERT, "convert"), (_SHUFFLE, "shuffle"), (_INT, "int_logic_shift"), (_FLOAT, "float_arith"))
 
 
 def classify(mnemonic: str, operands: str) -> str:
@@ -91,22 +94,9 @@ def classify(mnemonic: str, operands: str) -> str:
             return "reg_move"
         last = ops.rsplit(",", 1)[-1].strip()
         return "store" if "(" in last else "load"
-    if _FMA.match(m):
-        return "fma"
-    if _MINMAX.match(m):
-        return "minmax"
-    if _CMP.match(m):
-        return "compare_mask"
-    if _BLEND.match(m):
-        return "blend_select"
-    if _CONVERT.match(m):
-        return "convert"
-    if _SHUFFLE.match(m):
-        return "shuffle"
-    if _INT.match(m):
-        return "int_logic_shift"
-    if _FLOAT.match(m):
-        return "float_arith"
+    for pattern, cls in _BY_MNEMONIC:
+        if pattern.match(m):
+            return cls
     if m.startswith("v"):
         return "other"
     return "scalar"
