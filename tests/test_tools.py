@@ -67,7 +67,7 @@ def test_float_planes_refuse_a_mismatched_layout():
         variants.float_planes(dataclasses.replace(acc, nodes=other.nodes), v, f)
 
 
-def test_kernel_fingerprint_covers_packets_and_the_stack_top():
+def test_kernel_fingerprint_covers_packets_the_stack_top_and_word_fetches():
     configs = list(tool("kernel_fingerprint").combos())
     assert {(c.layout, c.stack_top) for c in configs} == {("bvh2", 0), ("cwbvh8", 0), ("cwbvh8", 3)}
     assert {c.any_hit_order for c in configs if c.packet > 1} == {"nearest", "slot", "farthest"}
@@ -75,6 +75,8 @@ def test_kernel_fingerprint_covers_packets_and_the_stack_top():
     assert packets == {(layout, k) for layout in ("bvh2", "cwbvh8") for k in (4, 8, 16)}
     assert all(c.loop == "while_while" and not c.persistent and not c.postpone for c in configs if c.packet > 1)
     assert len({c for c in configs}) == len(configs)
+    words = {(c.layout, c.packet) for c in configs if "words" in (c.node_fetch, c.triangle_fetch)}
+    assert words == {(layout, k) for layout in ("bvh2", "cwbvh8") for k in (1, 4, 8, 16)}
 
 
 def test_restrict_llvm_names_the_valid_instruction_sets():

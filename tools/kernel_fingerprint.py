@@ -61,6 +61,16 @@ def combos():
             yield dk.TraversalConfig(**flags)
         except ValueError:
             continue
+    # 32-bit word fetches (where the commit has them), on each kernel family rather than in the
+    # product above, which they would make 2.25 times as large.
+    for layout, packet, loop, fetches in itertools.product(
+            ("bvh2", "cwbvh8"), space.get("packet", (1,)), ("while_while", "if_if"),
+            (("words", "gather"), ("gather", "words"), ("words", "words"))):
+        try:
+            yield dk.TraversalConfig(layout=layout, packet=packet, loop=loop, node_fetch=fetches[0],
+                                     triangle_fetch=fetches[1])
+        except ValueError:
+            continue
 
 
 def fingerprint(variant: str) -> dict:
