@@ -35,7 +35,7 @@ from travlab.drjit_kernels.backend import backend
 from travlab.drjit_kernels.layout.cwbvh8 import WIDTH
 from travlab.drjit_kernels.precision import CONSERVATIVE_BOX_TESTS
 from travlab.drjit_kernels.kernels.ray_box import CONSERVATIVE, vmax, vmin
-from travlab.drjit_kernels.kernels.node_cwbvh8 import fetch_wide_node
+from travlab.drjit_kernels.kernels.node_cwbvh8 import fetch_node_float4, fetch_wide_node
 from travlab.drjit_kernels.layout.fetch import fetch4
 from travlab.plugin.bench import BenchOptions, prepare_scene
 from travlab.plugin.progress import BenchProgress
@@ -124,14 +124,14 @@ def float_planes(accel, vertices, faces) -> np.ndarray:
     tree has them (before quantisation), in the node order and slots the layout packed:
     per node lo.x[8], lo.y[8], lo.z[8], hi.x[8], hi.y[8], hi.z[8]. Every box lies inside
     its quantised one (checked)."""
-    from travlab.drjit_kernels.layout.cwbvh8 import assign_slots, dequantise, pack_arrays
+    from travlab.drjit_kernels.layout.cwbvh8 import assign_slots, dequantise, node_words, pack_arrays
     wide = accel.wide
     perm = assign_slots(wide)
     order = pack_arrays(wide, vertices, faces)[4]
     take = lambda a: np.take_along_axis(a, perm[:, :, None], axis=1)[order]
     lo, hi = take(wide.child_lo), take(wide.child_hi)
     filled = np.take_along_axis(wide.child_kind, perm, axis=1)[order] > 0
-    words = np.array(accel.nodes).view(np.uint32).reshape(-1, 20)
+    words = node_words(accel)
     if len(words) != len(lo):
         raise ValueError(f"float_planes: the packed layout has {len(words)} nodes, its wide tree {len(lo)} "
                          "(a two-level BVH, with instances, is not supported)")
@@ -152,7 +152,7 @@ def float_visit(planes):
     def visit(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False):
         t = backend()
         u = lambda x: dr.reinterpret_array(t.UInt32, x)
-        n0, n1 = fetch4(nodes, nodeIdx * 5), fetch4(nodes, nodeIdx * 5 + 1)
+        n0, n1 = fetch_node_float4(nodes, nodeIdx, 0), fetch_node_float4(nodes, nodeIdx, 1)
         imask, childBase, triBase, meta = u(n0.w) >> 24, u(n1.x), u(n1.y), (u(n1.z), u(n1.w))
         q = [dr.gather(t.Array4f, planes, nodeIdx * 12 + k) for k in range(12)]
         idir = ray.idir

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import drjit as dr
 
 from ..backend import backend
-from ..layout.fetch import fetch4
+from ..layout.fetch import TextureBuffer, WordBuffer, fetch4
 from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .ray_box import CONSERVATIVE, vmax, vmin
@@ -150,11 +150,22 @@ class WideNode(NamedTuple):
     far: list
 
 
+def fetch_node_float4(nodes, nodeIdx, k: int):
+    """Float4 ``k`` (0..4) of node ``nodeIdx`` in the split node array (layout.cwbvh8.WideNodes)."""
+    return fetch4(nodes.buf, nodes.tail + nodeIdx if k == 4 else nodeIdx * 4 + k)
+
+
 def fetch_wide_words(nodes, nodeIdx) -> WideWords:
-    """Fetch node ``nodeIdx``'s five float4 and split its header."""
+    """Fetch node ``nodeIdx`` (of layout.cwbvh8.WideNodes) and split its header: its first 64
+    bytes as one packet gather, the last 16 as another (texture and word fetches: five float4)."""
     t = backend()
     u = lambda x: dr.reinterpret_array(t.UInt32, x)
-    n0, n1, n2, n3, n4 = (fetch4(nodes, nodeIdx * 5 + k) for k in range(5))
+    if isinstance(nodes.buf, (TextureBuffer, WordBuffer)):
+        n0, n1, n2, n3 = (fetch_node_float4(nodes, nodeIdx, k) for k in range(4))
+    else:
+        head = dr.gather(t.ArrayXf, nodes.buf, nodeIdx, shape=(16, dr.width(nodeIdx)))
+        n0, n1, n2, n3 = (t.Array4f(*(head[4 * k + c] for c in range(4))) for k in range(4))
+    n4 = fetch_node_float4(nodes, nodeIdx, 4)
     w3 = u(n0.w)
     scale = [dr.reinterpret_array(t.Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]
     qlo = ((u(n2.x), u(n2.y)), (u(n2.z), u(n2.w)), (u(n3.x), u(n3.y)))

@@ -21,6 +21,11 @@ consecutively from ``triBase``. Slots are assigned by octant: slot ``s`` holds t
 a ray whose direction has the signs of ``s`` (bit 2: x < 0, bit 1: y, bit 0: z) meets
 first, so visiting slots in the order ``s ^ octant`` is close to front to back.
 
+In device memory the node array is split in two: first every node's words 0..15 (64 bytes a
+node, cache-line aligned), then every node's words 16..19 (16 bytes), so that the kernels
+fetch a node with one 64-byte packet load and one 16-byte one per lane instead of five
+16-byte ones (``node_words`` gives the (W, 20) words back).
+
 Triangles are Woop records (3 float4, as bvh2, no terminators) and raw vertex records in
 parallel arrays (NaN for degenerate triangles, as bvh2's: woop.triangle_records);
 ``tri_index`` maps a triangle to the input id.
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import drjit as dr
 import numpy as np
 
 from ..backend import aligned_zeros, backend, upload
@@ -54,7 +60,7 @@ ROOT_GROUP = 0x80000000
 @dataclass
 class Cwbvh8(FetchSources):
     """Device buffers of the cwbvh8 layout, plus what the host needs to know about them."""
-    nodes: object          # Float, 20 words per node
+    nodes: object          # Float: words 0..15 of every node, then words 16..19 of every node
     tris: object           # Float, 12 per triangle: Woop records
     verts: object          # Float, 12 per triangle: raw vertex records
     tri_index: object      # UInt32, one per triangle
@@ -75,6 +81,11 @@ class Cwbvh8(FetchSources):
     prims: object = None       # Float, 16 per analytic primitive (woop.analytic_records), or None
     instances: object = None   # Float, 16 per instance (instances.instance_records), or None
 
+    def sources(self, cfg):
+        """FetchSources.sources, the nodes as WideNodes (the split node array)."""
+        nodes, tris, verts = super().sources(cfg)
+        return WideNodes(nodes, 4 * self.n_nodes), tris, verts
+
     @property
     def bytes(self) -> dict:
         """Device memory one kernel reads: nodes, one triangle array, the triangle map."""
@@ -83,6 +94,34 @@ class Cwbvh8(FetchSources):
 
     def bytes_per_triangle(self) -> float:
         return sum(self.bytes.values()) / max(self.n_triangles, 1)
+
+
+class WideNodes:
+    """The node buffer as a kernel reads it (a Float, or a TextureBuffer / WordBuffer for
+    node_fetch = texture / words) and ``tail``, the float4 index where the nodes' words
+    16..19 begin. A plain class, as TextureBuffer; ``tail`` enters the kernels as an opaque
+    value, so that scenes of other sizes compile no new kernel."""
+    __slots__ = ("buf", "tail")
+
+    def __init__(self, buf, n_float4: int):
+        self.buf, self.tail = buf, dr.opaque(backend().UInt32, n_float4)
+
+
+def split_nodes(nodes: np.ndarray) -> np.ndarray:
+    """(W, 20) node words -> the device order: words 0..15 of every node, then 16..19, then
+    zeros to a multiple of 16 words (Dr.Jit's 16-word packet gather needs one)."""
+    nodes = nodes.reshape(-1, 20)
+    out = aligned_zeros(-(-nodes.size // 16) * 16, nodes.dtype)
+    out[:16 * len(nodes)] = nodes[:, :16].reshape(-1)
+    out[16 * len(nodes):nodes.size] = nodes[:, 16:].reshape(-1)
+    return out
+
+
+def node_words(accel) -> np.ndarray:
+    """(W, 20) uint32: the packed nodes' words in node order (split_nodes undone)."""
+    flat = np.array(accel.nodes).view(np.uint32)
+    n = accel.n_nodes
+    return np.concatenate([flat[:16 * n].reshape(n, 16), flat[16 * n:20 * n].reshape(n, 4)], axis=1)
 
 
 def octant_signs() -> np.ndarray:
@@ -280,7 +319,7 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
         tris, verts, tri_index = np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros(1, np.uint32)
     t = backend()
     inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
-    return Cwbvh8(nodes=upload(nodes, t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
+    return Cwbvh8(nodes=upload(split_nodes(nodes), t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
                   verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
                   depth=depth, stack_size=stack_size, backend=t.name, bvh=bvh, wide=wides[0],
