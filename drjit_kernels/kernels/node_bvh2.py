@@ -7,7 +7,7 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from ..layout.fetch import fetch4
+from ..layout.fetch import fetch16
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .lane_state import ENTRYPOINT_SENTINEL
 from .ray_box import intersect_children
@@ -48,10 +48,7 @@ def visit_node(nodes, nodeAddr, ray, hitT, cfg, active=True, order="nearest"):
     test (ray_box; precision.CONSERVATIVE_BOX_TESTS)."""
     Int32, UInt32 = backend().Int32, backend().UInt32
     addr = UInt32(nodeAddr)
-    n0 = fetch4(nodes, addr, active)
-    n1 = fetch4(nodes, addr + 1, active)
-    n2 = fetch4(nodes, addr + 2, active)
-    n3 = fetch4(nodes, addr + 3, active)
+    n0, n1, n2, n3 = fetch16(nodes, addr, active)
     o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
     c0min, c0max, c1min, c1max = intersect_children(n0, n1, n2, ray.idir, ray.ood, ray.tmin, hitT,
                                                     cfg.int_minmax, o)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from ..layout.fetch import fetch4
+from ..layout.fetch import fetch4, fetch16
 from ..layout.woop import TERMINATOR_BITS
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .inputs import kernel_inputs
@@ -132,7 +132,7 @@ def trace_packet(accel, rays, cfg, any_hit: bool, stats: bool):
         # Inner nodes: one fetch, K box tests, one decision.
         while (nodeAddr >= 0) & (nodeAddr != ENTRYPOINT_SENTINEL):
             addr = UInt32(nodeAddr)
-            n0, n1, n2, n3 = (fetch4(nodes, addr + k) for k in range(4))
+            n0, n1, n2, n3 = fetch16(nodes, addr)
             hit0 = dr.zeros(t.Bool, lanes)
             hit1 = dr.zeros(t.Bool, lanes)
             key0 = dr.full(t.Float, dr.inf, lanes)

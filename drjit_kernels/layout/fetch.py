@@ -73,6 +73,19 @@ def fetch4(source, index, active=True):
     return dr.gather(t.Array4f, source, index, active)
 
 
+def fetch16(source, index4, active=True):
+    """The four float4 at ``index4`` .. ``index4`` + 3 (UInt32, a multiple of 4) of a Float
+    buffer, a WordBuffer or a TextureBuffer: a 64-byte node. On LLVM a Float buffer of whole
+    blocks gives them as one 16-word packet gather (one address and one 64-byte load per SIMD
+    lane instead of four of each); CUDA keeps its four 128-bit loads."""
+    t = backend()
+    if (t.name == "llvm" and not isinstance(source, (TextureBuffer, WordBuffer))
+            and dr.width(source) % 16 == 0):
+        block = dr.gather(t.ArrayXf, source, index4 >> 2, active, shape=(16, dr.width(index4)))
+        return tuple(t.Array4f(*(block[4 * k + c] for c in range(4))) for k in range(4))
+    return tuple(fetch4(source, index4 + k if k else index4, active) for k in range(4))
+
+
 class FetchSources:
     """For a layout's buffers (attributes ``nodes``, ``tris``, ``verts``, ``_textures``): what
     a kernel of a given TraversalConfig reads them through."""
