@@ -9,7 +9,7 @@ from .triangle import record_buffer
 
 
 class KernelInputs(NamedTuple):
-    nodes: object        # the node buffer (Float; a WordBuffer or TextureBuffer for node_fetch="words" / "texture")
+    nodes: object        # the node buffer: Float, WordBuffer or TextureBuffer (node_fetch), in WideNodes for cwbvh8
     buf: object          # the primitive records the triangle test reads (Woop rows or vertices)
     visit: object        # the node visit: the layout's own unless the accel carries another
     prims: object        # analytic records; None: triangles only, and the triangle-only kernel
