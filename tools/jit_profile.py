@@ -303,12 +303,6 @@ def summary_line(row: dict) -> str:
             f"{row['samples']:6d} samples: " + ", ".join(f"{k} {v:.0%}" for k, v in top))
 
 
-def write_atomic(path: Path, doc: dict):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(path)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scenes", nargs="*")
@@ -324,6 +318,7 @@ def main(argv=None) -> int:
     p.add_argument("--from-raw", type=Path, help="analyse a --raw file (from this or another machine) instead")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
+    from travlab.plugin.atomic_file import write_json
     if args.from_raw:
         doc = json.loads(args.from_raw.read_text())
         rows = []
@@ -333,7 +328,7 @@ def main(argv=None) -> int:
         for row in rows:
             print(summary_line(row))
         if args.out:
-            write_atomic(args.out, {**doc, "options": doc["options"] | {"from_raw": args.from_raw.name},
+            write_json(args.out, {**doc, "options": doc["options"] | {"from_raw": args.from_raw.name},
                                     "rows": rows})
             print(f"wrote {args.out}")
         return 0
@@ -392,10 +387,10 @@ def main(argv=None) -> int:
            "cpu_target": llvm_target(), "classes": list(CLASSES),
            "options": {k: (v.name if isinstance(v, Path) else v) for k, v in vars(args).items()}}
     if args.raw:
-        write_atomic(args.raw, {**doc, "rows": raw_rows})
+        write_json(args.raw, {**doc, "rows": raw_rows})
         print(f"wrote {args.raw}")
     if args.out and can_analyse:
-        write_atomic(args.out, {**doc, "rows": rows})
+        write_json(args.out, {**doc, "rows": rows})
         print(f"wrote {args.out}")
     return 0
 

@@ -70,7 +70,7 @@ def descend(visit, nodes, stack, stackPtr, nodeAddr, ray, hitT, cfg, order="near
     """(nodeAddr, stackPtr) after visiting inner node ``nodeAddr``: on to the hit child that
     ``order`` puts first (visit_node) with the other one pushed, or the top of the stack
     when neither is hit."""
-    if order == "nearest":
+    if order == "nearest":      # a node_step written without ``order`` still serves closest hit
         near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg)
     else:
         near, far, both, neither = visit(nodes, nodeAddr, ray, hitT, cfg, order=order)

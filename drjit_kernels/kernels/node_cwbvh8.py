@@ -16,7 +16,7 @@ from typing import NamedTuple
 import drjit as dr
 
 from ..backend import backend
-from ..layout.fetch import TextureBuffer, WordBuffer, fetch4
+from ..layout.fetch import TextureBuffer, WordBuffer, fetch4, gather16
 from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from ..precision import CONSERVATIVE_BOX_TESTS
 from .ray_box import CONSERVATIVE, vmax, vmin
@@ -163,8 +163,7 @@ def fetch_wide_words(nodes, nodeIdx) -> WideWords:
     if isinstance(nodes.buf, (TextureBuffer, WordBuffer)):
         n0, n1, n2, n3 = (fetch_node_float4(nodes, nodeIdx, k) for k in range(4))
     else:
-        head = dr.gather(t.ArrayXf, nodes.buf, nodeIdx, shape=(16, dr.width(nodeIdx)))
-        n0, n1, n2, n3 = (t.Array4f(*(head[4 * k + c] for c in range(4))) for k in range(4))
+        n0, n1, n2, n3 = gather16(nodes.buf, nodeIdx)
     n4 = fetch_node_float4(nodes, nodeIdx, 4)
     w3 = u(n0.w)
     scale = [dr.reinterpret_array(t.Float, ((w3 >> (8 * a)) & 0xFF) << 23) for a in range(3)]

@@ -78,12 +78,18 @@ def fetch16(source, index4, active=True):
     buffer, a WordBuffer or a TextureBuffer: a 64-byte node. On LLVM a Float buffer of whole
     blocks gives them as one 16-word packet gather (one address and one 64-byte load per SIMD
     lane instead of four of each); CUDA keeps its four 128-bit loads."""
-    t = backend()
-    if (t.name == "llvm" and not isinstance(source, (TextureBuffer, WordBuffer))
+    if (backend().name == "llvm" and not isinstance(source, (TextureBuffer, WordBuffer))
             and dr.width(source) % 16 == 0):
-        block = dr.gather(t.ArrayXf, source, index4 >> 2, active, shape=(16, dr.width(index4)))
-        return tuple(t.Array4f(*(block[4 * k + c] for c in range(4))) for k in range(4))
+        return gather16(source, index4 >> 2, active)
     return tuple(fetch4(source, index4 + k if k else index4, active) for k in range(4))
+
+
+def gather16(source, block, active=True):
+    """The 16 words of ``block`` (UInt32) of a Float buffer (whose size is a multiple of 16)
+    as four float4, from one packet gather."""
+    t = backend()
+    words = dr.gather(t.ArrayXf, source, block, active, shape=(16, dr.width(block)))
+    return tuple(t.Array4f(*(words[4 * k + c] for c in range(4))) for k in range(4))
 
 
 class FetchSources:
