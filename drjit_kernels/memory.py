@@ -279,13 +279,13 @@ def bvh2_bytes(bvh):
     return FIXED_BYTES + PACK_CHUNK_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
 
 
-def cwbvh8_bytes(bvh, record_bytes: int = 64):
+def cwbvh8_bytes(bvh):
     """(host bytes, device bytes) of collapsing ``bvh`` to 8 wide and packing it as cwbvh8:
     an upper bound on the wide nodes (one per two binary nodes, 80 B), Woop and vertex
-    records of ``record_bytes`` each per reference (48, padded to 64 on LLVM), tri_index 4 B
-    per reference; the host holds the collapse's tables (about as much as bvh2's pack) besides."""
+    records of 48 B each per reference, tri_index 4 B per reference; the host holds the
+    collapse's tables (about as much as bvh2's pack) besides."""
     refs = int(bvh.prim_index.shape[0])
-    device = 80 * max(bvh.n_nodes // 2, 1) + (2 * record_bytes + 4) * max(refs, 1)
+    device = 80 * max(bvh.n_nodes // 2, 1) + (48 + 48 + 4) * max(refs, 1)
     return FIXED_BYTES + PACK_CHUNK_BYTES + PACK_HOST_BYTES_PER_REFERENCE * refs + device, device
 
 

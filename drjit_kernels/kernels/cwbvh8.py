@@ -21,7 +21,7 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.cwbvh8 import ROOT_GROUP
-from ..layout.fetch import fetch_record
+from ..layout.fetch import fetch4
 from .inputs import kernel_inputs
 from .instance import enter_instance
 from .lane_state import LevelState, begin, refill, results
@@ -52,7 +52,7 @@ def take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top):
     return nodeIdx, nodeBits, stackPtr, top
 
 
-def next_triangle(cfg, buf, stride: int, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
+def next_triangle(cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr,
                   any_hit: bool, prims=None, instanced: bool = False):
     """Test the primitive of the lowest bit of the triangle group (so that, as in bvh2's
     leaves, of two triangles at exactly the same distance the first in leaf order wins);
@@ -62,9 +62,9 @@ def next_triangle(cfg, buf, stride: int, triBase, triBits, nodeBits, stackPtr, r
     UInt32, Int32 = backend().UInt32, backend().Int32
     bit = UInt32(dr.tzcnt(triBits))
     triBits = triBits & (triBits - 1)
-    triAddr = stride * (triBase + bit)
-    r0, r1, r2 = fetch_record(buf, triBase + bit, stride)
-    hit, tt = intersect_record(cfg, buf, triAddr, r0, ray, hitT, prims=prims, instanced=instanced, rest=(r1, r2))
+    triAddr = 3 * (triBase + bit)
+    r0 = fetch4(buf, triAddr)
+    hit, tt = intersect_record(cfg, buf, triAddr, r0, ray, hitT, prims=prims, instanced=instanced)
     reference, index = instance_reference(r0) if instanced else (False, None)
     hitT = dr.select(hit, tt, hitT)
     hitAddr = dr.select(hit, Int32(triAddr), hitAddr)
@@ -123,7 +123,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if if_if:
             if triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
-                    cfg, buf, accel.index_stride, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
                     instanced)
                 if instanced:
                     lvl = lvl.replace(hitInst=dr.select(hit, lvl.inst, lvl.hitInst))
@@ -134,7 +134,7 @@ def trace_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         else:
             while triBits != 0:
                 triBits, nodeBits, stackPtr, hitT, hitAddr, hit, reference, slotIndex = next_triangle(
-                    cfg, buf, accel.index_stride, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
+                    cfg, buf, triBase, triBits, nodeBits, stackPtr, ray, hitT, hitAddr, any_hit, prims,
                     instanced)
                 if instanced:
                     lvl = lvl.replace(hitInst=dr.select(hit, lvl.inst, lvl.hitInst))

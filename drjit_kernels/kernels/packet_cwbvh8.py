@@ -20,7 +20,7 @@ import drjit as dr
 
 from ..backend import backend
 from ..layout.cwbvh8 import ROOT_GROUP
-from ..layout.fetch import fetch_record
+from ..layout.fetch import fetch4
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
 from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, pop, \
@@ -87,8 +87,8 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         while triBits != 0:
             tbit = UInt32(dr.tzcnt(triBits))
             triBits = triBits & (triBits - 1)
-            triAddr = accel.index_stride * (triBase + tbit)
-            r0, r1, r2 = fetch_record(buf, triBase + tbit, accel.index_stride)
+            triAddr = 3 * (triBase + tbit)
+            r0, r1, r2 = (fetch4(buf, triAddr + k) for k in range(3))
             hitT, hitAddr, active, found = test_packet_record(cfg, r0, r1, r2, Int32(triAddr), ray, hitT,
                                                               hitAddr, active, any_hit)
             if any_hit:

@@ -40,18 +40,15 @@ def instance_reference(r0):
     return (r0.x == ANALYTIC_MARK) & (r0.y == INSTANCE), backend().UInt32(r0.z)
 
 
-def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True, prims=None, instanced=False, rest=None):
+def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True, prims=None, instanced=False):
     """(hit, t) of the primitive record at float4 ``slot`` of ``buf`` (Woop rows for
-    ``woop``, else raw vertices), whose first float4 ``r0`` is already fetched (or None), and
-    with ``rest`` its other two.
+    ``woop``, else raw vertices), whose first float4 ``r0`` is already fetched (or None).
     With ``prims`` (the scene has analytic primitives) a marker record (woop.ANALYTIC_MARK)
     is tested as its analytic primitive; without, the code is the triangle test alone. An
     instance reference (``instanced``) is no hit here: the kernel enters it."""
     if r0 is None:
         r0 = fetch4(buf, slot, active)
-    if rest is None:
-        rest = fetch4(buf, slot + 1, active), fetch4(buf, slot + 2, active)
-    hit, t = test_record(cfg, r0, *rest, ray, hitT)
+    hit, t = _triangle(cfg, buf, slot, r0, ray, hitT, active)
     if instanced:
         hit &= r0.x != ANALYTIC_MARK
     if prims is None:
@@ -61,6 +58,12 @@ def intersect_record(cfg, buf, slot, r0, ray, hitT, active=True, prims=None, ins
         analytic &= r0.y != INSTANCE
     hit_a, t_a = intersect_analytic(prims, backend().UInt32(r0.z), ray, hitT, active & analytic)
     return dr.select(analytic, hit_a, hit), dr.select(analytic, t_a, t)
+
+
+def _triangle(cfg, buf, slot, r0, ray, hitT, active):
+    r1 = fetch4(buf, slot + 1, active)
+    r2 = fetch4(buf, slot + 2, active)
+    return test_record(cfg, r0, r1, r2, ray, hitT)
 
 
 def test_record(cfg, r0, r1, r2, ray, hitT):

@@ -65,7 +65,7 @@ class Cwbvh8(FetchSources):
     verts: object          # Float, 12 per triangle: raw vertex records
     tri_index: object      # UInt32, one per triangle
     n_nodes: int
-    n_slots: int           # float4 slots of the triangle arrays (index_stride per triangle)
+    n_slots: int           # float4 slots of the triangle arrays (3 per triangle)
     n_triangles: int
     depth: int
     stack_size: int
@@ -73,7 +73,7 @@ class Cwbvh8(FetchSources):
     bvh: BVH
     wide: WideBVH          # the 8-wide tree it was packed from
     layout: str = "cwbvh8"
-    index_stride: int = 3  # float4 slots per tri_index entry: record_slots
+    index_stride: int = 3  # float4 slots per tri_index entry
     _textures: dict = None
     node_step: object = None   # the kernels' node visit; None: the layout's own
     origin: tuple = (0.0, 0.0, 0.0)   # the frame origin (build/frame.py): rays are shifted by it
@@ -90,7 +90,7 @@ class Cwbvh8(FetchSources):
     def bytes(self) -> dict:
         """Device memory one kernel reads: nodes, one triangle array, the triangle map."""
         return {"nodes": 80 * self.n_nodes, "triangles": 16 * self.n_slots,
-                "tri_index": 4 * (self.n_slots // self.index_stride)}
+                "tri_index": 4 * (self.n_slots // 3)}
 
     def bytes_per_triangle(self) -> float:
         return sum(self.bytes.values()) / max(self.n_triangles, 1)
@@ -211,10 +211,9 @@ def _unary(count):
 
 
 def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic=None,
-                analytic_offset: int = 0, slots: int = 3):
-    """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (slots T,4),
-    raw verts (slots T,4), tri_index (T,) uint32 and the node order (new index -> wide node).
-    A record is three float4; ``slots`` = 4 pads it with a zero float4 (record_slots)."""
+                analytic_offset: int = 0):
+    """The cwbvh8 arrays in numpy: nodes (W,20) words (float32 view), Woop tris (3T,4),
+    raw verts (3T,4), tri_index (T,) uint32 and the node order (new index -> wide node)."""
     perm = assign_slots(wide)
     W = len(perm)
     take = lambda a: np.take_along_axis(a, perm.reshape(W, WIDTH, *([1] * (a.ndim - 2))), axis=1)
@@ -274,18 +273,11 @@ def pack_arrays(wide: WideBVH, vertices: np.ndarray, faces: np.ndarray, analytic
     tri_index = aligned_zeros(max(T, 1), np.uint32)
     tri_index[dest] = wide.leaf_prims[ref]
     prim = tri_index[:T].astype(np.int64)
-    tris = aligned_zeros((max(T, 1), slots, 4), np.float32)
-    verts = aligned_zeros((max(T, 1), slots, 4), np.float32)
+    tris = aligned_zeros((max(T, 1), 3, 4), np.float32)
+    verts = aligned_zeros((max(T, 1), 3, 4), np.float32)
     if T:
-        primitive_records(vertices, faces, analytic, prim, analytic_offset, out=(tris[:T, :3], verts[:T, :3]))
+        primitive_records(vertices, faces, analytic, prim, analytic_offset, out=(tris[:T], verts[:T]))
     return words.view(np.float32), tris.reshape(-1, 4), verts.reshape(-1, 4), tri_index, order
-
-
-def record_slots(backend_name: str) -> int:
-    """float4 slots a triangle record takes: 4 on LLVM (the three float4 padded to 64 bytes, so
-    that a lane fetches a record with one 16-word packet gather), 3 on CUDA (three 128-bit loads
-    either way)."""
-    return 4 if backend_name == "llvm" else 3
 
 
 def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: int = 64,
@@ -299,9 +291,7 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
     (each wide level pushes at most one node group; entering an instance three entries),
     and memory.InsufficientMemoryError when the memory the pack needs is not available.
     """
-    t = backend()
-    slots = record_slots(t.name)
-    check_pack_memory(*cwbvh8_bytes(bvh, 16 * slots), f"packing a BVH of {len(bvh.prim_index):,} triangle "
+    check_pack_memory(*cwbvh8_bytes(bvh), f"packing a BVH of {len(bvh.prim_index):,} triangle "
                       f"references in the cwbvh8 layout")
     trees = levels(bvh, vertices, faces)
     if wide is None:
@@ -313,26 +303,26 @@ def pack_cwbvh8(bvh: BVH, vertices: np.ndarray, faces: np.ndarray, stack_size: i
                          f"of {stack_size} entries (needs stack_size >= {depth + 1})")
     parts, n_nodes, n_tris, roots, records = [], 0, 0, [], []
     for (tree, v, f, a), w in zip(trees, wides):
-        nodes, tris, verts, tri_index, _ = pack_arrays(w, v, f, a, sum(len(r) // 4 for r in records), slots)
+        nodes, tris, verts, tri_index, _ = pack_arrays(w, v, f, a, sum(len(r) // 4 for r in records))
         T = len(tri_index) if len(w.leaf_prims) else 0
         words = nodes.view(np.uint32)
         words[:, 4] += n_nodes
         words[:, 5] += n_tris
         roots.append(n_nodes)
-        parts.append((nodes, tris[:slots * T], verts[:slots * T], tri_index[:T]))
+        parts.append((nodes, tris[:3 * T], verts[:3 * T], tri_index[:T]))
         n_nodes, n_tris = n_nodes + len(nodes), n_tris + T
         if a is not None:
             records.append(analytic_records(a))
     nodes, tris, verts, tri_index = (parts[0] if len(parts) == 1 else
                                      [np.concatenate([p[k] for p in parts]) for k in range(4)])
     if not len(tri_index):
-        tris, verts = (np.zeros((slots, 4), np.float32) for _ in range(2))
-        tri_index = np.zeros(1, np.uint32)
+        tris, verts, tri_index = np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros(1, np.uint32)
+    t = backend()
     inst = instance_records(bvh, roots[1:]) if bvh.instances is not None else None
     return Cwbvh8(nodes=upload(split_nodes(nodes), t.Float, fresh=True), tris=upload(tris, t.Float, fresh=True),
                   verts=upload(verts, t.Float, fresh=True), tri_index=upload(tri_index, t.UInt32, fresh=True),
                   n_nodes=len(nodes), n_slots=len(tris), n_triangles=int(bvh.n_triangles),
                   depth=depth, stack_size=stack_size, backend=t.name, bvh=bvh, wide=wides[0],
                   origin=tuple(bvh.origin), woop_ratio=bvh_woop_ratio(bvh, vertices, faces),
-                  index_stride=slots, prims=upload(np.concatenate(records), t.Float) if records else None,
+                  prims=upload(np.concatenate(records), t.Float) if records else None,
                   instances=upload(inst, t.Float) if inst is not None else None)

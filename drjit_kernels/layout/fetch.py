@@ -84,16 +84,6 @@ def fetch16(source, index4, active=True):
     return tuple(fetch4(source, index4 + k if k else index4, active) for k in range(4))
 
 
-def fetch_record(source, index, stride: int, active=True):
-    """The three float4 of triangle record ``index`` (UInt32) of a layout whose records take
-    ``stride`` float4 slots. Records padded to 64 bytes (stride 4) in a Float buffer on LLVM come
-    from one 16-word packet gather, as fetch16; else three float4 fetches."""
-    if stride == 4:
-        return fetch16(source, index << 2, active)[:3]
-    slot = stride * index
-    return tuple(fetch4(source, slot + k if k else slot, active) for k in range(3))
-
-
 def gather16(source, block, active=True):
     """The 16 words of ``block`` (UInt32) of a Float buffer (whose size is a multiple of 16)
     as four float4, from one packet gather."""
