@@ -62,6 +62,9 @@ class TraversalConfig:
     packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(while_while, either layout)")
+    packet_planes: bool = flag(False, (False, True), tune=False, doc="cwbvh8 packets (packet > 1): a node's 48 "
+                               "plane bytes converted to floats once per packet instead of once per "
+                               "ray; no effect on other kernels")
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -223,6 +226,13 @@ def _valid_change(cfg: TraversalConfig, name: str, value) -> dict | None:
     return None
 
 
+def _inert(cfg: TraversalConfig, change: dict) -> bool:
+    """Whether ``change`` leaves every kernel of ``cfg`` as it is (packet_planes without
+    cwbvh8 packets)."""
+    new = cfg.replace(**change)
+    return set(change) == {"packet_planes"} and (new.layout != "cwbvh8" or new.packet == 1)
+
+
 def ablation_specs(base: str = "kepler") -> list[str]:
     """``base`` and each single-flag change of it that forms a valid config: the rows of
     a Table 2 for today's hardware. For ``auto``, the changes of its configuration of any
@@ -236,7 +246,7 @@ def ablation_specs(base: str = "kepler") -> list[str]:
                 if value == getattr(cfg, name):
                     continue
                 change = _valid_change(cfg, name, value)
-                if change is not None:
+                if change is not None and not _inert(cfg, change):
                     specs.append(":".join([base] + [f"{k}={str(v).lower()}" for k, v in change.items()]))
         for size in (32, 128):
             if size != cfg.stack_size:

@@ -82,7 +82,7 @@ def test_tune_stores_what_wins_per_ray_type(fresh_cache, tmp_path):
                  "--rays", "primary,ao", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     per = doc["tuned_per_ray_type"]
-    assert set(per) <= {"primary", "ao"} and all(set(v) == {"packet"} for v in per.values())
+    assert set(per) <= {"primary", "ao"} and all(set(v) <= {"packet", "packet_planes"} for v in per.values())
     assert any(r["config"].endswith("packet=4") or "packet=4" in r["config"] for r in doc["runs"])
     for ray_type in ("primary", "ao"):
         flags = {**doc["tuned_flags"], **per.get(ray_type, {})}

@@ -32,10 +32,15 @@ def _kind_K():
             yield pytest.param(kind, K, marks=pytest.mark.slow if slow else ())
 
 
+#: the packet kernels: each layout's, and the 8-wide one with its planes decoded once a packet.
+PACKET_KERNELS = ["bvh2", "cwbvh8", "cwbvh8:packet_planes=true"]
+
+
 @pytest.mark.parametrize("kind,K", list(_kind_K()))
 @pytest.mark.parametrize("test", ["woop", "moller_trumbore", "watertight"])
-@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
-def test_packets_hit_what_brute_force_hits(K, kind, test, layout):
+@pytest.mark.parametrize("kernel", PACKET_KERNELS)
+def test_packets_hit_what_brute_force_hits(K, kind, test, kernel):
+    layout, _, extra = kernel.partition(":")
     v, f = scene(kind)
     o, d = rays(K + 100, 2003, v)                     # 2003 rays: the last packet is partial
     d[::97] = 0.0                                     # invalid rays inside packets
@@ -45,7 +50,7 @@ def test_packets_hit_what_brute_force_hits(K, kind, test, layout):
     acc = dk.pack(bvh, layout)
     r = dk.Rays.from_numpy(o, d)
     base = f"baseline:layout={layout}:triangle_test={test}"
-    cfg = f"{base}:packet={K}"
+    cfg = f"{base}:packet={K}" + (f":{extra}" if extra else "")
     h = dk.trace(acc, r, cfg).numpy()
     bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, h["hit"], h["tri"], h["t"])
     assert len(bad) == 0, f"{len(bad)} rays differ from brute force, e.g. {bad[:5]}"
@@ -99,10 +104,11 @@ def test_packets_refuse_analytic_primitives():
 
 
 @pytest.mark.parametrize("order", ["slot", "farthest"])
-@pytest.mark.parametrize("layout", ["bvh2", "cwbvh8"])
-def test_packet_any_hit_in_every_child_order(layout, order):
+@pytest.mark.parametrize("kernel", PACKET_KERNELS)
+def test_packet_any_hit_in_every_child_order(kernel, order):
     """any_hit_order in packets (the first active ray's order): occlusion as the per-ray
     kernel's closest hits say, and nothing before the closest hit."""
+    layout, _, extra = kernel.partition(":")
     v, f = scene("soup")
     o, d = rays(104, 2003, v)
     d[200:264] *= np.array([-1.0, 1.0, -1.0], np.float32)   # packets whose rays' octants differ
@@ -110,7 +116,29 @@ def test_packet_any_hit_in_every_child_order(layout, order):
     per_ray = dk.trace(acc, dk.Rays.from_numpy(o, d), f"baseline:layout={layout}").numpy()
     with_t = dk.Rays.from_numpy(o, d, 0.0, np.where(per_ray["hit"], per_ray["t"] * 0.999, 1.0))
     for K in (4, 8):
-        cfg = f"baseline:layout={layout}:packet={K}:any_hit_order={order}"
+        cfg = f"baseline:layout={layout}:packet={K}:any_hit_order={order}" + (f":{extra}" if extra else "")
         a = dk.trace(acc, dk.Rays.from_numpy(o, d), cfg, any_hit=True).numpy()
         assert np.array_equal(a["hit"], per_ray["hit"]) and a["hit"].sum() > 50
         assert not dk.trace(acc, with_t, cfg, any_hit=True).numpy()["hit"][per_ray["hit"]].any()
+
+
+def test_packet_planes_changes_the_cwbvh8_packet_kernels_only():
+    """packet_planes is its own 8-wide packet kernel, closest and any hit; per-ray kernels and
+    bvh2's packets never see it."""
+    import drjit as dr
+
+    def kernels(acc, r, cfg, any_hit):
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            dr.kernel_history()
+            dk.trace(acc, r, cfg, any_hit=any_hit)
+            return [k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    v, f = soup(3, m=100)
+    o, d = rays(3, 256, v)
+    r = dk.Rays.from_numpy(o, d)
+    bvh = dk.build(v, f, cache=False)
+    for layout, packet, differs in (("cwbvh8", 4, True), ("cwbvh8", 1, False), ("bvh2", 4, False)):
+        acc = dk.pack(bvh, layout=layout)
+        base = dk.TraversalConfig(layout=layout, packet=packet)
+        for any_hit in (False, True):
+            same = kernels(acc, r, base, any_hit) == kernels(acc, r, base.replace(packet_planes=True), any_hit)
+            assert same != differs, (layout, packet, any_hit)

@@ -23,8 +23,8 @@ from ..layout.cwbvh8 import ROOT_GROUP
 from ..layout.fetch import fetch4
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
-from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, pop, \
-    visit_wide_node
+from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, \
+    packet_planes, pop, visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .syntax import syntax
 
@@ -39,6 +39,56 @@ def packet_child_order(ray, active, order: str = "nearest"):
     return octinv
 
 
+def packet_signs(ray, active):
+    """(neg, mixed): per axis whether the lane's first active ray goes negative (the signs
+    packet_planes orders a node's planes by), and whether any active ray's signs differ."""
+    neg = [ray[-1].idir[a] < 0.0 for a in range(3)]
+    for r, a in zip(reversed(ray[:-1]), reversed(active[:-1])):
+        neg = [dr.select(a, r.idir[k] < 0.0, neg[k]) for k in range(3)]
+    mixed = dr.zeros(backend().Bool, dr.width(active[0]))
+    for r, a in zip(ray, active):
+        mixed |= a & ((r.idir[0] < 0.0) ^ neg[0] | (r.idir[1] < 0.0) ^ neg[1] | (r.idir[2] < 0.0) ^ neg[2])
+    return neg, mixed
+
+
+def packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool, ordered: bool):
+    """(hitmask, leafMask, rays_in): the union of the K rays' child hits at a node, the
+    hit leaf children (with stats) and the rays that hit any child (with stats)."""
+    UInt32 = backend().UInt32
+    lanes = dr.width(octinv)
+    hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
+    for j in range(len(ray)):
+        node = decode_for_ray(words, ray[j].idir, ray[j].ood)
+        m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True,
+                           planes=planes, ordered=ordered)
+        hitmask |= m
+        if stats:
+            leafMask |= lh
+            rays_in += dr.select(m != 0, 1, 0)
+    return hitmask, leafMask, rays_in
+
+
+def node_hits(words, signs, ray, octinv, hitT, active, cfg, stats: bool):
+    """packet_hits of a fetched node: each ray converting the plane bytes itself, or with
+    ``cfg.packet_planes`` once for the packet (``signs``: packet_signs)."""
+    if not cfg.packet_planes:
+        return packet_hits(words, None, ray, octinv, hitT, active, cfg, stats, True)
+    return shared_plane_hits(words, packet_planes(words, signs[0]), signs[1], ray, octinv, hitT, active, cfg,
+                             stats)
+
+
+@syntax
+def shared_plane_hits(words, planes, mixed, ray, octinv, hitT, active, cfg, stats: bool):
+    """packet_hits on a packet's shared planes: in the first ray's order where every ray has
+    its signs, else (a branch, taken where a SIMD group holds a packet of mixed signs)
+    ordered per ray."""
+    if mixed:
+        hitmask, leafMask, rays_in = packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats, False)
+    else:
+        hitmask, leafMask, rays_in = packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats, True)
+    return hitmask, leafMask, rays_in
+
+
 @syntax
 def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     """(hitT, hitAddr, counters, None) per ray, hitAddr the float4 slot of the hit
@@ -51,6 +101,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
     anyActive = any_of(active)
 
     octinv = packet_child_order(ray, active, cfg.traversal_order(any_hit))
+    signs = packet_signs(ray, active) if cfg.packet_planes else None
     stack = new_stack(cfg)
     stackPtr = dr.zeros(UInt32, lanes)
     top = new_top(cfg, lanes)
@@ -66,16 +117,7 @@ def trace_packet_cwbvh8(accel, rays, cfg, any_hit: bool, stats: bool):
         if nodeBits > NO_INNER:
             nodeIdx, nodeBits, stackPtr, top = take_nearest(nodeBase, nodeBits, octinv, stack, stackPtr, top)
             words = fetch_wide_words(nodes, nodeIdx)
-            hitmask = dr.zeros(UInt32, lanes)
-            leafMask = dr.zeros(UInt32, lanes)
-            rays_in = dr.zeros(UInt32, lanes)
-            for j in range(K):
-                node = decode_for_ray(words, ray[j].idir, ray[j].ood)
-                m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
-                hitmask |= m
-                if stats:
-                    leafMask |= lh
-                    rays_in += dr.select(m != 0, 1, 0)
+            hitmask, leafMask, rays_in = node_hits(words, signs, ray, octinv, hitT, active, cfg, stats)
             nodeBase = words.childBase
             nodeBits = (hitmask & 0xFF000000) | words.imask
             triBase = words.triBase
