@@ -62,9 +62,9 @@ class TraversalConfig:
     packet: int = flag(1, (1, 4, 8, 16), doc="rays per lane: 1, per-ray traversal; K > 1, "
                        "packets of K consecutive rays with one stack and one node fetch "
                        "(while_while, either layout)")
-    packet_planes: bool = flag(False, (False, True), tune=False, doc="cwbvh8 packets (packet > 1): a node's 48 "
-                               "plane bytes converted to floats once per packet instead of once per "
-                               "ray; no effect on other kernels")
+    packet_planes: bool = flag(False, (False, True), tune=False, doc="cwbvh8 packets (packet > 1): "
+                               "a node's 48 plane bytes converted to floats once per packet instead of "
+                               "once per ray; no effect on other kernels (tuned per ray type)")
 
     def __post_init__(self):
         for name, valid in CHOICES.items():

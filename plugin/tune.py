@@ -32,16 +32,26 @@ def score(rows, spec) -> float:
     return math.exp(sum(math.log(x) for x in rates) / len(rates)) if rates else 0.0
 
 
+#: flags a packet kernel needs at their defaults (TraversalConfig: packets are while-while loops).
+PACKET_NEEDS = ("loop", "postpone", "persistent")
+
+
 def _candidates(best: dict, flag: str) -> list:
-    """(spec, flags) of ``best`` with each value of ``flag`` that forms a valid configuration."""
+    """(spec, flags) of ``best`` with each value of ``flag`` that forms a valid configuration;
+    a packet size that ``best``'s loop flags exclude comes with those flags at their defaults
+    (so that a per-ray if-if best still has its packets tried)."""
     out = []
     for value in CHOICES[flag]:
-        trial = {**best, flag: value}
-        try:
-            TraversalConfig(**trial)
-        except ValueError:
-            continue
-        out.append((_spec(trial), trial))
+        trials = [{**best, flag: value}]
+        if flag == "packet":
+            trials.append({k: v for k, v in trials[0].items() if k not in PACKET_NEEDS})
+        for trial in trials:
+            try:
+                TraversalConfig(**trial)
+            except ValueError:
+                continue
+            out.append((_spec(trial), trial))
+            break
     return out
 
 
@@ -92,7 +102,9 @@ def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
         log(f"{ray_type} rays, packet: " + ", ".join(f"packet={trial['packet']} {s:.2f}" for s, _, trial in scored))
         top_score, top_spec, top = scored[0]
         if top_spec != current and top_score > score(mine, current) * 1.01:
-            per_ray_type[ray_type] = {"packet": top["packet"]}
+            per_ray_type[ray_type] = {"packet": top["packet"],
+                                      **{k: getattr(TraversalConfig(), k) for k in PACKET_NEEDS
+                                         if k in best and k not in top}}
     rows += tune_packet_planes(refs, opts, best, per_ray_type, progress, log)
     return per_ray_type, rows
 

@@ -82,7 +82,8 @@ def test_tune_stores_what_wins_per_ray_type(fresh_cache, tmp_path):
                  "--rays", "primary,ao", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     per = doc["tuned_per_ray_type"]
-    assert set(per) <= {"primary", "ao"} and all(set(v) <= {"packet", "packet_planes"} for v in per.values())
+    allowed = {"packet", "packet_planes", "loop", "postpone", "persistent"}
+    assert set(per) <= {"primary", "ao"} and all("packet" in v and set(v) <= allowed for v in per.values())
     assert any(r["config"].endswith("packet=4") or "packet=4" in r["config"] for r in doc["runs"])
     for ray_type in ("primary", "ao"):
         flags = {**doc["tuned_flags"], **per.get(ray_type, {})}
@@ -100,3 +101,12 @@ def test_ablation_of_auto_has_each_ray_types_single_flag_rows(fresh_cache):
     for spec in specs:
         for ray_type in tuning.RAY_TYPES:
             parse_config_spec(spec, ray_type)                          # every row valid for every ray type
+
+
+def test_tuner_tries_packets_after_a_per_ray_loop_win():
+    """A per-ray best whose loop flags packets exclude (if-if, persistent) still has each packet
+    size tried, with those flags back at their defaults."""
+    from travlab.plugin.tune import _candidates
+    specs = dict(_candidates({"layout": "cwbvh8", "loop": "if_if", "persistent": True}, "packet"))
+    assert set(specs) == {"baseline:layout=cwbvh8:loop=if_if:persistent=true", "baseline:layout=cwbvh8:packet=4",
+                          "baseline:layout=cwbvh8:packet=8", "baseline:layout=cwbvh8:packet=16"}
