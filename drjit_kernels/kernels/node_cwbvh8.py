@@ -199,7 +199,7 @@ def visit_wide_node(nodes, nodeIdx, ray, octinv, hitT, cfg, stats: bool = False)
 
 
 def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, active=None,
-               leaf_mask: bool = False, planes=None, ordered: bool = True):
+               leaf_mask: bool = False):
     """(hitmask, leafHits): inner children hit by ``ray`` at bits 24 + (slot ^ octinv),
     the triangles of its hit leaf children at bits 0..23; ``leafHits`` counts the hit leaf
     children (with ``stats``, else None), or with ``leaf_mask`` has bit c set for each hit
@@ -212,12 +212,7 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
     (precision.CONSERVATIVE_BOX_TESTS) the box test is conservative, as ray_box's: each plane
     ``p + q * scale`` is formed in float32 (it still encloses the real box, rounding being
     monotonic), its slab distance is ``(plane - o) * idir``, and the far end is widened by
-    CONSERVATIVE.
-
-    ``planes`` (packet_planes, shared by a packet's rays) gives the bytes already as floats;
-    ``ordered`` says that they are this ray's near and far planes, else each slab's ends
-    are ordered per ray (min / max: the same values as the ray's own near and far planes,
-    the slab distance being monotonic in the plane)."""
+    CONSERVATIVE."""
     t = backend()
     UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
     idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
@@ -239,16 +234,9 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
     leafHits = dr.zeros(UInt32, width) if stats else None
     for c in range(WIDTH):
         h, shift = c // 4, 8 * (c % 4)
-        if planes is None:
-            byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
-            tnear = [i(slab(byte(near, a), a)) for a in range(3)]
-            tfar = [slab(byte(far, a), a) for a in range(3)]
-        else:
-            tnear = [slab(planes[0][a][c], a) for a in range(3)]
-            tfar = [slab(planes[1][a][c], a) for a in range(3)]
-            if not ordered:
-                tnear, tfar = [vmin(x, y) for x, y in zip(tnear, tfar)], [vmax(x, y) for x, y in zip(tnear, tfar)]
-            tnear = [i(x) for x in tnear]
+        byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
+        tnear = [i(slab(byte(near, a), a)) for a in range(3)]
+        tfar = [slab(byte(far, a), a) for a in range(3)]
         if o is not None:
             tfar = [x * CONSERVATIVE for x in tfar]
         tfar = [i(x) for x in tfar]
@@ -268,11 +256,15 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
 
 
 def packet_planes(w: WideWords, neg) -> tuple:
-    """(near, far), each [axis][child]: the node's 48 quantised planes as floats, once for
-    a packet, near and far for the directions' signs ``neg`` (per axis: the packet's first
-    ray going negative)."""
-    Float = backend().Float
+    """(near, far), each [axis][half]: the node's quantised plane words for a packet, near and
+    far for the directions' signs ``neg`` (per axis: the packet's first ray going negative);
+    plane_floats gives one child's as floats."""
     near = [[dr.select(neg[a], w.qhi[a][h], w.qlo[a][h]) for h in range(2)] for a in range(3)]
     far = [[dr.select(neg[a], w.qlo[a][h], w.qhi[a][h]) for h in range(2)] for a in range(3)]
-    as_floats = lambda ws: [[Float((ws[a][c // 4] >> (8 * (c % 4))) & 0xFF) for c in range(WIDTH)] for a in range(3)]
-    return as_floats(near), as_floats(far)
+    return near, far
+
+
+def plane_floats(words, c: int) -> list:
+    """Child ``c``'s three planes of packet_planes' near or far ``words``, as floats."""
+    Float = backend().Float
+    return [Float((words[a][c // 4] >> (8 * (c % 4))) & 0xFF) for a in range(3)]

@@ -10,8 +10,13 @@ decides only which child comes first, never which are visited). Each triangle of
 is fetched once and tested against every active ray; a ray whose t bound excludes a child
 did not add it, but tests its triangles when another ray did, which cannot change its
 closest hit (the test keeps t inside the ray's own interval). Any-hit: a ray that has found
-its hit drops out; the packet ends when none is left. Counters as in packet.py, ``packet_rays`` counting the active rays that hit each
-visited node (any of its children).
+its hit drops out; the packet ends when none is left. Counters as in packet.py, ``packet_rays``
+counting the active rays that hit each visited node (any of its children).
+
+``packet_planes``: the node's plane bytes are converted to floats once for the packet, in the
+sign order of its first active ray, and each child's planes are tested against every ray before
+the next child's (shared_plane_hits); a SIMD group holding a packet whose rays' signs differ
+takes a branch that orders each slab per ray.
 """
 
 from __future__ import annotations
@@ -19,13 +24,15 @@ from __future__ import annotations
 import drjit as dr
 
 from ..backend import backend
-from ..layout.cwbvh8 import ROOT_GROUP
+from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from ..layout.fetch import fetch4
+from ..precision import CONSERVATIVE_BOX_TESTS
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
 from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, \
-    packet_planes, pop, visit_wide_node
+    packet_planes, plane_floats, pop, visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
+from .ray_box import CONSERVATIVE, vmax, vmin
 from .syntax import syntax
 
 
@@ -51,16 +58,16 @@ def packet_signs(ray, active):
     return neg, mixed
 
 
-def packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool, ordered: bool):
-    """(hitmask, leafMask, rays_in): the union of the K rays' child hits at a node, the
-    hit leaf children (with stats) and the rays that hit any child (with stats)."""
+def packet_hits(words, ray, octinv, hitT, active, cfg, stats: bool):
+    """(hitmask, leafMask, rays_in): the union of the K rays' child hits at a node, each ray
+    decoding the node for itself; the hit leaf children (with stats) and the rays that hit any
+    child (with stats)."""
     UInt32 = backend().UInt32
     lanes = dr.width(octinv)
     hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
     for j in range(len(ray)):
         node = decode_for_ray(words, ray[j].idir, ray[j].ood)
-        m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True,
-                           planes=planes, ordered=ordered)
+        m, lh = child_hits(node, ray[j], octinv, hitT[j], cfg, stats, active[j], leaf_mask=True)
         hitmask |= m
         if stats:
             leafMask |= lh
@@ -68,24 +75,79 @@ def packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool, orde
     return hitmask, leafMask, rays_in
 
 
+def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool, ordered: bool):
+    """packet_hits on the packet's ``planes`` (packet_planes), child by child: each child's six
+    planes tested against every ray in turn, so that one child's planes are live at a time and
+    not the node's 48, and the union of the rays' hits turned into the group bits once.
+    ``ordered``: the planes are every ray's near and far ones, else each slab's ends are ordered
+    per ray (min / max give the values of the ray's own near and far planes, the slab distance
+    being monotonic in the plane)."""
+    t = backend()
+    UInt32, Int32 = t.UInt32, t.Int32
+    lanes = dr.width(octinv)
+    o = [r.o for r in ray] if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
+    dec = [decode_for_ray(words, r.idir, r.ood) for r in ray]
+    if cfg.int_minmax:
+        i = lambda x: dr.reinterpret_array(Int32, x)
+    else:
+        i = lambda x: x
+    lower = [i(r.tmin) for r in ray]
+    upper = [i(h) for h in hitT]
+    hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
+    rayHit = [dr.zeros(t.Bool, lanes) for _ in ray] if stats else None
+    for c in range(WIDTH):
+        near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
+        anyHit = dr.zeros(t.Bool, lanes)
+        for j, r in enumerate(ray):
+            d = dec[j]
+            if o is None:
+                slab = lambda q, a: dr.fma(q, d.adj_idir[a], d.adj_orig[a])
+            else:
+                slab = lambda q, a: (dr.fma(q, d.scale[a], d.n0[a]) - o[j][a]) * r.idir[a]
+            tnear = [slab(near[a], a) for a in range(3)]
+            tfar = [slab(far[a], a) for a in range(3)]
+            if not ordered:
+                tnear, tfar = [vmin(x, y) for x, y in zip(tnear, tfar)], [vmax(x, y) for x, y in zip(tnear, tfar)]
+            tnear = [i(x) for x in tnear]
+            if o is not None:
+                tfar = [x * CONSERVATIVE for x in tfar]
+            tfar = [i(x) for x in tfar]
+            entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower[j]))
+            exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper[j]))
+            hit = (entry <= exit_) & active[j]
+            anyHit |= hit
+            if stats:
+                rayHit[j] |= hit
+        h, shift = c // 4, 8 * (c % 4)
+        m = (words.meta[h] >> shift) & 0xFF
+        inner = (m & 0x18) == 0x18
+        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+        hitmask |= dr.select(anyHit, (m >> 5) << bitIndex, 0)
+        if stats:
+            leafMask |= dr.select(anyHit & ~inner & (m != 0), 1 << c, 0)
+    if stats:
+        for hit in rayHit:
+            rays_in += dr.select(hit, 1, 0)
+    return hitmask, leafMask, rays_in
+
+
 def node_hits(words, signs, ray, octinv, hitT, active, cfg, stats: bool):
     """packet_hits of a fetched node: each ray converting the plane bytes itself, or with
     ``cfg.packet_planes`` once for the packet (``signs``: packet_signs)."""
     if not cfg.packet_planes:
-        return packet_hits(words, None, ray, octinv, hitT, active, cfg, stats, True)
-    return shared_plane_hits(words, packet_planes(words, signs[0]), signs[1], ray, octinv, hitT, active, cfg,
+        return packet_hits(words, ray, octinv, hitT, active, cfg, stats)
+    return packet_plane_hits(words, packet_planes(words, signs[0]), signs[1], ray, octinv, hitT, active, cfg,
                              stats)
 
 
 @syntax
-def shared_plane_hits(words, planes, mixed, ray, octinv, hitT, active, cfg, stats: bool):
-    """packet_hits on a packet's shared planes: in the first ray's order where every ray has
-    its signs, else (a branch, taken where a SIMD group holds a packet of mixed signs)
-    ordered per ray."""
+def packet_plane_hits(words, planes, mixed, ray, octinv, hitT, active, cfg, stats: bool):
+    """shared_plane_hits in the first ray's order where every ray has its signs, else (a
+    branch, taken where a SIMD group holds a packet of mixed signs) ordered per ray."""
     if mixed:
-        hitmask, leafMask, rays_in = packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats, False)
+        hitmask, leafMask, rays_in = shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats, False)
     else:
-        hitmask, leafMask, rays_in = packet_hits(words, planes, ray, octinv, hitT, active, cfg, stats, True)
+        hitmask, leafMask, rays_in = shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats, True)
     return hitmask, leafMask, rays_in
 
 
