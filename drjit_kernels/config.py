@@ -96,6 +96,8 @@ class TraversalConfig:
             raise ValueError(f"TraversalConfig.postpone={self.postpone} does not apply to "
                              "layout='cwbvh8': its kernel holds the hit leaves of a node as a "
                              "triangle group, there is no leaf to park; use postpone=0")
+        if self.packet_planes and (self.packet == 1 or self.layout != "cwbvh8"):
+            object.__setattr__(self, "packet_planes", False)     # no kernel reads it: one config
         if self.packet > 1 and (self.loop != "while_while" or self.postpone or self.persistent):
             raise ValueError(f"TraversalConfig.packet={self.packet} is built for loop='while_while', "
                              "postpone=0, persistent=false (one stack and one node fetch per packet "

@@ -36,13 +36,16 @@ DEFAULT_AUTO = {
 #: the ray types ``auto`` may be resolved for (the benchmark's and the integrator's).
 RAY_TYPES = ("primary", "ao", "diffuse")
 
-#: ``auto``'s flags for one ray type, laid over DEFAULT_AUTO. LLVM camera rays: packets of 4
-#: on the 8-wide layout, 1.2-1.4x its per-ray kernel on both benchmark scenes on every CPU
-#: measured (results/llvm/isa_avx2_trees.json, AVX2; packets_camera.json and isa_avx2.json,
-#: AVX-512), while AO and diffuse rays lose with packets (0.5-0.9x) and stay per ray. CUDA:
-#: per-ray traversal beats packets on every ray type (results/cuda/packets.json).
+#: ``auto``'s flags for one ray type, laid over DEFAULT_AUTO. LLVM camera rays: packets on the
+#: 8-wide layout, 1.2-1.4x its per-ray kernel on both benchmark scenes on every CPU measured
+#: (results/llvm/isa_avx2_trees.json, AVX2; packets_camera.json and isa_avx2.json, AVX-512), of
+#: 8 rays with the node's planes decoded once a packet (packet_planes), ahead of packets of 4
+#: without on Sapphire Rapids, on Zen 5 and on Zen 5 held to AVX2 (results/llvm/
+#: packet_planes_isa_spr.json, packet_planes_isa_znver5.json); AO and diffuse rays lose with
+#: packets (0.5-0.9x) and stay per ray. CUDA: per-ray traversal beats packets on every ray type
+#: (results/cuda/packets.json).
 DEFAULT_AUTO_PER_RAY_TYPE = {
-    "llvm": {"primary": {"packet": 4}},
+    "llvm": {"primary": {"packet": 8, "packet_planes": True}},
     "cuda": {},
 }
 

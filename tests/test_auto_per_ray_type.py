@@ -28,7 +28,7 @@ def fresh_cache(tmp_path, monkeypatch):
 def test_default_auto_per_ray_type(fresh_cache):
     base = parse_config_spec("auto")
     assert base.layout == "cwbvh8" and base.int_minmax and base.packet == 1
-    assert parse_config_spec("auto", "primary") == base.replace(packet=4)
+    assert parse_config_spec("auto", "primary") == base.replace(packet=8, packet_planes=True)
     assert parse_config_spec("auto", "ao") == base == parse_config_spec("auto", "diffuse")
     assert tuning.auto_flags("cuda", "primary") == tuning.auto_flags("cuda")    # per ray on the GPU
 
@@ -57,12 +57,13 @@ def test_bench_rows_resolve_auto_per_ray_type(fresh_cache, tmp_path):
     assert main(["bench", "hall:30k", "--res", "32x24", "--spp2", "1", "--repeats", "1",
                  "--configs", "auto", "--json", str(out)]) == 0
     rows = {r["ray_type"]: r for r in json.loads(out.read_text())["runs"]}
-    assert rows["primary"]["flags"]["packet"] == 4 and rows["ao"]["flags"]["packet"] == 1
+    assert rows["primary"]["flags"]["packet"] == 8 and rows["ao"]["flags"]["packet"] == 1
+    assert rows["primary"]["flags"]["packet_planes"] and not rows["ao"]["flags"]["packet_planes"]
     assert rows["diffuse"]["flags"]["packet"] == 1 and rows["primary"]["flags"]["layout"] == "cwbvh8"
     assert all(r["hit_agreement"] >= 0.999 for r in rows.values())
     from travlab.plugin.report import resolved_presets
     assert resolved_presets(json.loads(out.read_text())["runs"]) == [
-        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest, packet=4; ao, "
+        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest, packet=8, packet_planes=true; ao, "
         "diffuse rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest"]
 
 
@@ -70,7 +71,7 @@ def test_integrator_traces_camera_rays_with_their_own_auto(fresh_cache):
     from test_integrator import render, small_scene
     scene = small_scene()
     img, integ = render(scene, rays="ao", samples=4, ao_radius=1.0, config="auto")
-    assert integ.configs["primary"].packet == 4 and integ.configs["ao"].packet == 1
+    assert integ.configs["primary"].packet == 8 and integ.configs["ao"].packet == 1
     per_ray, _ = render(scene, rays="ao", samples=4, ao_radius=1.0, config="auto", packet=1)
     assert np.array_equal(img, per_ray)                         # packets hit what each ray hits
 

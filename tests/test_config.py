@@ -37,8 +37,17 @@ def test_invalid_combination():
 def test_every_listed_value_is_accepted_somewhere():
     for flag, values in CHOICES.items():
         for v in values:
-            base = {"loop": "while_while"} if flag == "postpone" else {"layout": "cwbvh8"} if flag == "stack_top" else {}
+            base = ({"loop": "while_while"} if flag == "postpone" else {"layout": "cwbvh8"} if flag == "stack_top"
+                    else {"layout": "cwbvh8", "packet": 4} if flag == "packet_planes" else {})
             assert getattr(dk.TraversalConfig(**base, **{flag: v}), flag) == v
+
+
+def test_packet_planes_without_8_wide_packets_is_the_config_without_it():
+    """packet_planes reads as false where no kernel reads it, so that equal kernels are equal configs."""
+    assert dk.TraversalConfig(packet_planes=True) == dk.TraversalConfig()
+    assert dk.TraversalConfig(layout="cwbvh8", packet_planes=True) == dk.TraversalConfig(layout="cwbvh8")
+    assert dk.TraversalConfig(packet=4, packet_planes=True) == dk.TraversalConfig(packet=4)
+    assert dk.TraversalConfig(layout="cwbvh8", packet=4, packet_planes=True).packet_planes
 
 
 def test_presets_and_specs():

@@ -89,10 +89,13 @@ def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool
     dec = [decode_for_ray(words, r.idir, r.ood) for r in ray]
     if cfg.int_minmax:
         i = lambda x: dr.reinterpret_array(Int32, x)
+        empty = (Int32(0x7FFFFFFF), Int32(-0x80000000))
     else:
         i = lambda x: x
-    lower = [i(r.tmin) for r in ray]
-    upper = [i(h) for h in hitT]
+        empty = (t.Float(dr.inf), t.Float(-dr.inf))
+    # An inactive ray's interval is empty (entry +max, exit -max): no child test reads its mask.
+    lower = [dr.select(a, i(r.tmin), empty[0]) for r, a in zip(ray, active)]
+    upper = [dr.select(a, i(h), empty[1]) for h, a in zip(hitT, active)]
     hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
     rayHit = [dr.zeros(t.Bool, lanes) for _ in ray] if stats else None
     for c in range(WIDTH):
@@ -114,7 +117,7 @@ def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool
             tfar = [i(x) for x in tfar]
             entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower[j]))
             exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper[j]))
-            hit = (entry <= exit_) & active[j]
+            hit = entry <= exit_
             anyHit |= hit
             if stats:
                 rayHit[j] |= hit
