@@ -65,6 +65,9 @@ class TraversalConfig:
     packet_planes: bool = flag(False, (False, True), tune=False, doc="cwbvh8 packets (packet > 1): "
                                "a node's 48 plane bytes converted to floats once per packet instead of "
                                "once per ray; no effect on other kernels (tuned per ray type)")
+    child_loop: bool = flag(False, (False, True), tune=False, doc="cwbvh8 packets with packet_planes: "
+                            "a node's eight children tested in a loop instead of unrolled, half the "
+                            "code; no effect on other kernels (tuned per ray type)")
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -98,6 +101,8 @@ class TraversalConfig:
                              "triangle group, there is no leaf to park; use postpone=0")
         if self.packet_planes and (self.packet == 1 or self.layout != "cwbvh8"):
             object.__setattr__(self, "packet_planes", False)     # no kernel reads it: one config
+        if self.child_loop and not self.packet_planes:
+            object.__setattr__(self, "child_loop", False)
         if self.packet > 1 and (self.loop != "while_while" or self.postpone or self.persistent):
             raise ValueError(f"TraversalConfig.packet={self.packet} is built for loop='while_while', "
                              "postpone=0, persistent=false (one stack and one node fetch per packet "
@@ -229,10 +234,9 @@ def _valid_change(cfg: TraversalConfig, name: str, value) -> dict | None:
 
 
 def _inert(cfg: TraversalConfig, change: dict) -> bool:
-    """Whether ``change`` leaves every kernel of ``cfg`` as it is (packet_planes without
-    cwbvh8 packets)."""
-    new = cfg.replace(**change)
-    return set(change) == {"packet_planes"} and (new.layout != "cwbvh8" or new.packet == 1)
+    """Whether ``change`` leaves every kernel of ``cfg`` as it is (a flag no kernel of it reads,
+    such as packet_planes without cwbvh8 packets, reads as its default)."""
+    return cfg.replace(**change) == cfg
 
 
 def ablation_specs(base: str = "kepler") -> list[str]:

@@ -41,11 +41,12 @@ RAY_TYPES = ("primary", "ao", "diffuse")
 #: (results/llvm/isa_avx2_trees.json, AVX2; packets_camera.json and isa_avx2.json, AVX-512), of
 #: 8 rays with the node's planes decoded once a packet (packet_planes), ahead of packets of 4
 #: without on Sapphire Rapids, on Zen 5 and on Zen 5 held to AVX2 (results/llvm/
-#: packet_planes_isa_spr.json, packet_planes_isa_znver5.json); AO and diffuse rays lose with
+#: packet_planes_isa_spr.json, packet_planes_isa_znver5.json), its children tested in a loop
+#: (child_loop: half the code, results/llvm/child_loop_isa_znver5.json); AO and diffuse rays lose with
 #: packets (0.5-0.9x) and stay per ray. CUDA: per-ray traversal beats packets on every ray type
 #: (results/cuda/packets.json).
 DEFAULT_AUTO_PER_RAY_TYPE = {
-    "llvm": {"primary": {"packet": 8, "packet_planes": True}},
+    "llvm": {"primary": {"packet": 8, "packet_planes": True, "child_loop": True}},
     "cuda": {},
 }
 

@@ -109,25 +109,31 @@ def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
     return per_ray_type, rows
 
 
+#: the flags of the 8-wide packet kernels alone, each timed on and off in this order where the
+#: ray type's kernel reads it (child_loop only where packet_planes won).
+PACKET_KERNEL_FLAGS = ("packet_planes", "child_loop")
+
+
 def tune_packet_planes(refs, opts, best: dict, per_ray_type: dict, progress=None, log=print):
-    """The rows of timing packet_planes on each ray type that traces 8-wide packets (it has no
-    effect on other kernels), with and without, in one step; sets it in ``per_ray_type`` where
-    it wins by more than 1%."""
+    """The rows of timing packet_planes, then child_loop, on each ray type that traces 8-wide
+    packets (they have no effect on other kernels), with and without, one step each; sets each
+    in ``per_ray_type`` where it wins by more than 1%."""
     rows, ray_types = [], opts.ray_types
     try:
         for ray_type in ray_types:
-            flags = {**best, **per_ray_type.get(ray_type, {})}
-            trial = TraversalConfig(**flags)
-            if trial.layout != "cwbvh8" or trial.packet == 1:
-                continue
-            pair = [_spec(flags), _spec({**flags, "packet_planes": True})]
-            opts.configs, opts.ray_types = tuple(pair), (ray_type,)
-            mine = [r for ref in refs for r in bench_scene(ref, opts, progress)]
-            rows += mine
-            off, on = (score(mine, spec) for spec in pair)
-            log(f"{ray_type} rays, packet_planes: false {off:.2f}, true {on:.2f}")
-            if on > off * 1.01:
-                per_ray_type[ray_type] = {**per_ray_type.get(ray_type, {}), "packet_planes": True}
+            for name in PACKET_KERNEL_FLAGS:
+                flags = {**best, **per_ray_type.get(ray_type, {})}
+                trial = TraversalConfig(**flags)
+                if trial.replace(**{name: True}) == trial:
+                    continue
+                pair = [_spec(flags), _spec({**flags, name: True})]
+                opts.configs, opts.ray_types = tuple(pair), (ray_type,)
+                mine = [r for ref in refs for r in bench_scene(ref, opts, progress)]
+                rows += mine
+                off, on = (score(mine, spec) for spec in pair)
+                log(f"{ray_type} rays, {name}: false {off:.2f}, true {on:.2f}")
+                if on > off * 1.01:
+                    per_ray_type[ray_type] = {**per_ray_type.get(ray_type, {}), name: True}
     finally:
         opts.ray_types = ray_types
     return rows

@@ -28,7 +28,7 @@ def fresh_cache(tmp_path, monkeypatch):
 def test_default_auto_per_ray_type(fresh_cache):
     base = parse_config_spec("auto")
     assert base.layout == "cwbvh8" and base.int_minmax and base.packet == 1
-    assert parse_config_spec("auto", "primary") == base.replace(packet=8, packet_planes=True)
+    assert parse_config_spec("auto", "primary") == base.replace(packet=8, packet_planes=True, child_loop=True)
     assert parse_config_spec("auto", "ao") == base == parse_config_spec("auto", "diffuse")
     assert tuning.auto_flags("cuda", "primary") == tuning.auto_flags("cuda")    # per ray on the GPU
 
@@ -59,11 +59,13 @@ def test_bench_rows_resolve_auto_per_ray_type(fresh_cache, tmp_path):
     rows = {r["ray_type"]: r for r in json.loads(out.read_text())["runs"]}
     assert rows["primary"]["flags"]["packet"] == 8 and rows["ao"]["flags"]["packet"] == 1
     assert rows["primary"]["flags"]["packet_planes"] and not rows["ao"]["flags"]["packet_planes"]
+    assert rows["primary"]["flags"]["child_loop"] and not rows["ao"]["flags"]["child_loop"]
     assert rows["diffuse"]["flags"]["packet"] == 1 and rows["primary"]["flags"]["layout"] == "cwbvh8"
     assert all(r["hit_agreement"] >= 0.999 for r in rows.values())
     from travlab.plugin.report import resolved_presets
     assert resolved_presets(json.loads(out.read_text())["runs"]) == [
-        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest, packet=8, packet_planes=true; ao, "
+        "auto: primary rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest, packet=8, packet_planes=true, "
+        "child_loop=true; ao, "
         "diffuse rays layout=cwbvh8, int_minmax=true, stack_top=3, any_hit_order=farthest"]
 
 
@@ -83,7 +85,7 @@ def test_tune_stores_what_wins_per_ray_type(fresh_cache, tmp_path):
                  "--rays", "primary,ao", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     per = doc["tuned_per_ray_type"]
-    allowed = {"packet", "packet_planes", "loop", "postpone", "persistent"}
+    allowed = {"packet", "packet_planes", "child_loop", "loop", "postpone", "persistent"}
     assert set(per) <= {"primary", "ao"} and all("packet" in v and set(v) <= allowed for v in per.values())
     assert any(r["config"].endswith("packet=4") or "packet=4" in r["config"] for r in doc["runs"])
     for ray_type in ("primary", "ao"):

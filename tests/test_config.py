@@ -38,7 +38,8 @@ def test_every_listed_value_is_accepted_somewhere():
     for flag, values in CHOICES.items():
         for v in values:
             base = ({"loop": "while_while"} if flag == "postpone" else {"layout": "cwbvh8"} if flag == "stack_top"
-                    else {"layout": "cwbvh8", "packet": 4} if flag == "packet_planes" else {})
+                    else {"layout": "cwbvh8", "packet": 4} if flag == "packet_planes"
+                    else {"layout": "cwbvh8", "packet": 4, "packet_planes": True} if flag == "child_loop" else {})
             assert getattr(dk.TraversalConfig(**base, **{flag: v}), flag) == v
 
 
@@ -48,6 +49,15 @@ def test_packet_planes_without_8_wide_packets_is_the_config_without_it():
     assert dk.TraversalConfig(layout="cwbvh8", packet_planes=True) == dk.TraversalConfig(layout="cwbvh8")
     assert dk.TraversalConfig(packet=4, packet_planes=True) == dk.TraversalConfig(packet=4)
     assert dk.TraversalConfig(layout="cwbvh8", packet=4, packet_planes=True).packet_planes
+
+
+def test_child_loop_without_packet_planes_is_the_config_without_it():
+    """child_loop, a form of the packet_planes kernels, reads as false where none is traced."""
+    assert dk.TraversalConfig(layout="cwbvh8", packet=8, child_loop=True) == dk.TraversalConfig(layout="cwbvh8",
+                                                                                                 packet=8)
+    assert dk.TraversalConfig(packet=8, packet_planes=True, child_loop=True) == dk.TraversalConfig(packet=8)
+    assert dk.TraversalConfig(layout="cwbvh8", packet=8, packet_planes=True, child_loop=True).child_loop
+    assert parse_config_spec("baseline:layout=cwbvh8:child_loop=true") == dk.TraversalConfig(layout="cwbvh8")
 
 
 def test_presets_and_specs():

@@ -36,7 +36,9 @@ WIDE_CONFIGS = [
     dk.TraversalConfig(layout="cwbvh8", loop="if_if", any_hit_order="slot"),
     # LLVM's auto for camera rays, and its packets with the planes decoded once a packet
     dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, any_hit_order="farthest", packet=4),
-    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, packet=8, packet_planes=True)]
+    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, packet=8, packet_planes=True),
+    dk.TraversalConfig(layout="cwbvh8", int_minmax=True, stack_top=3, any_hit_order="farthest", packet=8,
+                       packet_planes=True, child_loop=True)]
 
 
 def configs_for(accel):

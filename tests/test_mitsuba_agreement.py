@@ -63,7 +63,8 @@ def test_every_flag_value_agrees_with_mitsuba_and_baseline(shared_scene):
         "baseline:layout=cwbvh8:packet=4:stack_top=2",
         "baseline:layout=cwbvh8:packet=4:node_fetch=words:triangle_fetch=words:int_minmax=true",
         "baseline:layout=cwbvh8:packet=4:packet_planes=true:int_minmax=true:stack_top=3",
-        "baseline:layout=cwbvh8:packet=8:packet_planes=true:triangle_test=watertight"]))
+        "baseline:layout=cwbvh8:packet=8:packet_planes=true:triangle_test=watertight",
+        "baseline:layout=cwbvh8:packet=16:packet_planes=true:child_loop=true:triangle_test=moller_trumbore"]))
     opts = BenchOptions(resolution=(96, 72), spp2=2, warmup=0, repeats=1, configs=tuple(specs),
                         stats=False)
     rows = bench_scene(shared_scene("sibenik"), opts)

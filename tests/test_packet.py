@@ -32,8 +32,9 @@ def _kind_K():
             yield pytest.param(kind, K, marks=pytest.mark.slow if slow else ())
 
 
-#: the packet kernels: each layout's, and the 8-wide one with its planes decoded once a packet.
-PACKET_KERNELS = ["bvh2", "cwbvh8", "cwbvh8:packet_planes=true"]
+#: the packet kernels: each layout's, and the 8-wide one with its planes decoded once a packet,
+#: its children unrolled and in a loop.
+PACKET_KERNELS = ["bvh2", "cwbvh8", "cwbvh8:packet_planes=true", "cwbvh8:packet_planes=true:child_loop=true"]
 
 
 @pytest.mark.parametrize("kind,K", list(_kind_K()))
@@ -122,9 +123,10 @@ def test_packet_any_hit_in_every_child_order(kernel, order):
         assert not dk.trace(acc, with_t, cfg, any_hit=True).numpy()["hit"][per_ray["hit"]].any()
 
 
-def test_packet_planes_changes_the_cwbvh8_packet_kernels_only():
-    """packet_planes is its own 8-wide packet kernel, closest and any hit; per-ray kernels and
-    bvh2's packets never see it."""
+@pytest.mark.parametrize("flag", ["packet_planes", "child_loop"])
+def test_packet_planes_changes_the_cwbvh8_packet_kernels_only(flag):
+    """packet_planes is its own 8-wide packet kernel, closest and any hit, and child_loop its
+    own form of that; per-ray kernels and bvh2's packets never see either."""
     import drjit as dr
 
     def kernels(acc, r, cfg, any_hit):
@@ -138,7 +140,7 @@ def test_packet_planes_changes_the_cwbvh8_packet_kernels_only():
     bvh = dk.build(v, f, cache=False)
     for layout, packet, differs in (("cwbvh8", 4, True), ("cwbvh8", 1, False), ("bvh2", 4, False)):
         acc = dk.pack(bvh, layout=layout)
-        base = dk.TraversalConfig(layout=layout, packet=packet)
+        base = dk.TraversalConfig(layout=layout, packet=packet, packet_planes=flag == "child_loop")
         for any_hit in (False, True):
-            same = kernels(acc, r, base, any_hit) == kernels(acc, r, base.replace(packet_planes=True), any_hit)
+            same = kernels(acc, r, base, any_hit) == kernels(acc, r, base.replace(**{flag: True}), any_hit)
             assert same != differs, (layout, packet, any_hit)

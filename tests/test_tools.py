@@ -67,7 +67,7 @@ def test_float_planes_refuse_a_mismatched_layout():
         variants.float_planes(dataclasses.replace(acc, nodes=other.nodes), v, f)
 
 
-def test_kernel_fingerprint_covers_packets_the_stack_top_word_fetches_and_packet_planes():
+def test_kernel_fingerprint_covers_packets_the_stack_top_word_fetches_packet_planes_and_child_loop():
     configs = list(tool("kernel_fingerprint").combos())
     assert {(c.layout, c.stack_top) for c in configs} == {("bvh2", 0), ("cwbvh8", 0), ("cwbvh8", 3)}
     assert {c.any_hit_order for c in configs if c.packet > 1} == {"nearest", "slot", "farthest"}
@@ -77,10 +77,11 @@ def test_kernel_fingerprint_covers_packets_the_stack_top_word_fetches_and_packet
     assert len({c for c in configs}) == len(configs)
     words = {(c.layout, c.packet) for c in configs if "words" in (c.node_fetch, c.triangle_fetch)}
     assert words == {(layout, k) for layout in ("bvh2", "cwbvh8") for k in (1, 4, 8, 16)}
-    planes = {(c.layout, c.packet, c.any_hit_order, c.stack_top, c.int_minmax, c.triangle_test)
+    planes = {(c.layout, c.packet, c.any_hit_order, c.stack_top, c.int_minmax, c.triangle_test, c.child_loop)
               for c in configs if c.packet_planes}
-    assert planes == {("cwbvh8", k, order, top, mm, test) for k in (4, 8, 16) for order in ("nearest", "slot", "farthest")
-                      for top in (0, 3) for mm in (False, True) for test in ("woop", "moller_trumbore", "watertight")}
+    assert planes == {("cwbvh8", k, order, top, mm, test, loop) for k in (4, 8, 16)
+                      for order in ("nearest", "slot", "farthest") for top in (0, 3) for mm in (False, True)
+                      for test in ("woop", "moller_trumbore", "watertight") for loop in (False, True)}
 
 
 def test_restrict_llvm_names_the_valid_instruction_sets():

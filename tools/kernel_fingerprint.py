@@ -73,12 +73,14 @@ def combos():
             continue
     # packet_planes (where the commit has it) on the 8-wide packets it changes, with each
     # any-hit order, stack top, min/max form and triangle test (watertight's box test is the
-    # conservative one).
+    # conservative one); each in both of child_loop's forms where the commit has that.
     if "packet_planes" in fields:
-        for packet, order, stack_top, int_minmax, test in itertools.product(
-                (4, 8, 16), space["any_hit_order"], space["stack_top"], (False, True), space["triangle_test"]):
+        loops = (False, True) if "child_loop" in fields else (False,)
+        for packet, order, stack_top, int_minmax, test, loop in itertools.product(
+                (4, 8, 16), space["any_hit_order"], space["stack_top"], (False, True), space["triangle_test"], loops):
             yield dk.TraversalConfig(layout="cwbvh8", packet=packet, packet_planes=True, any_hit_order=order,
-                                     stack_top=stack_top, int_minmax=int_minmax, triangle_test=test)
+                                     stack_top=stack_top, int_minmax=int_minmax, triangle_test=test,
+                                     **({"child_loop": True} if loop else {}))
 
 
 def fingerprint(variant: str) -> dict:

@@ -264,7 +264,15 @@ def packet_planes(w: WideWords, neg) -> tuple:
     return near, far
 
 
-def plane_floats(words, c: int) -> list:
-    """Child ``c``'s three planes of packet_planes' near or far ``words``, as floats."""
-    Float = backend().Float
-    return [Float((words[a][c // 4] >> (8 * (c % 4))) & 0xFF) for a in range(3)]
+def plane_floats(words, c) -> list:
+    """Child ``c``'s three planes of packet_planes' near or far ``words``, as floats; ``c`` a
+    slot, or per lane (a UInt32: child_loop)."""
+    return [backend().Float(child_byte(words[a], c)) for a in range(3)]
+
+
+def child_byte(pair, c):
+    """Child ``c``'s byte of a pair of words holding one per child, four per word (the plane
+    and meta words; ``c`` as in plane_floats)."""
+    if isinstance(c, int):
+        return (pair[c // 4] >> (8 * (c % 4))) & 0xFF
+    return (dr.select(c >= 4, pair[1], pair[0]) >> ((c & 3) * 8)) & 0xFF

@@ -30,7 +30,7 @@ from ..precision import CONSERVATIVE_BOX_TESTS
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
 from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, \
-    packet_planes, plane_floats, pop, visit_wide_node
+    child_byte, packet_planes, plane_floats, pop, visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
 from .ray_box import CONSERVATIVE, vmax, vmin
 from .syntax import syntax
@@ -83,46 +83,20 @@ def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool
     per ray (min / max give the values of the ray's own near and far planes, the slab distance
     being monotonic in the plane)."""
     t = backend()
-    UInt32, Int32 = t.UInt32, t.Int32
+    UInt32 = t.UInt32
     lanes = dr.width(octinv)
-    o = [r.o for r in ray] if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
-    dec = [decode_for_ray(words, r.idir, r.ood) for r in ray]
-    if cfg.int_minmax:
-        i = lambda x: dr.reinterpret_array(Int32, x)
-        empty = (Int32(0x7FFFFFFF), Int32(-0x80000000))
-    else:
-        i = lambda x: x
-        empty = (t.Float(dr.inf), t.Float(-dr.inf))
-    # An inactive ray's interval is empty (entry +max, exit -max): no child test reads its mask.
-    lower = [dr.select(a, i(r.tmin), empty[0]) for r, a in zip(ray, active)]
-    upper = [dr.select(a, i(h), empty[1]) for h, a in zip(hitT, active)]
+    dec, lower, upper = ray_intervals(words, ray, hitT, active, cfg)
     hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
     rayHit = [dr.zeros(t.Bool, lanes) for _ in ray] if stats else None
     for c in range(WIDTH):
         near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
         anyHit = dr.zeros(t.Bool, lanes)
         for j, r in enumerate(ray):
-            d = dec[j]
-            if o is None:
-                slab = lambda q, a: dr.fma(q, d.adj_idir[a], d.adj_orig[a])
-            else:
-                slab = lambda q, a: (dr.fma(q, d.scale[a], d.n0[a]) - o[j][a]) * r.idir[a]
-            tnear = [slab(near[a], a) for a in range(3)]
-            tfar = [slab(far[a], a) for a in range(3)]
-            if not ordered:
-                tnear, tfar = [vmin(x, y) for x, y in zip(tnear, tfar)], [vmax(x, y) for x, y in zip(tnear, tfar)]
-            tnear = [i(x) for x in tnear]
-            if o is not None:
-                tfar = [x * CONSERVATIVE for x in tfar]
-            tfar = [i(x) for x in tfar]
-            entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower[j]))
-            exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper[j]))
-            hit = entry <= exit_
+            hit = plane_box_hit(dec[j], r, near, far, lower[j], upper[j], cfg, ordered)
             anyHit |= hit
             if stats:
                 rayHit[j] |= hit
-        h, shift = c // 4, 8 * (c % 4)
-        m = (words.meta[h] >> shift) & 0xFF
+        m = child_byte(words.meta, c)
         inner = (m & 0x18) == 0x18
         bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
         hitmask |= dr.select(anyHit, (m >> 5) << bitIndex, 0)
@@ -133,6 +107,75 @@ def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool
             rays_in += dr.select(hit, 1, 0)
     return hitmask, leafMask, rays_in
 
+
+@syntax
+def shared_plane_hits_loop(words, planes, ray, octinv, hitT, active, cfg, stats: bool, ordered: bool):
+    """shared_plane_hits with the eight children in a loop (``child_loop``): one child's tests
+    in the kernel instead of eight, about half the instructions for packets of 8 on LLVM."""
+    UInt32 = backend().UInt32
+    lanes = dr.width(octinv)
+    dec, lower, upper = ray_intervals(words, ray, hitT, active, cfg)
+    hitmask = dr.zeros(UInt32, lanes)
+    leafMask = dr.zeros(UInt32, lanes)
+    rayBits = dr.zeros(UInt32, lanes)
+    c = dr.zeros(UInt32, lanes)
+    while c < WIDTH:
+        near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
+        anyHit = dr.zeros(backend().Bool, lanes)
+        for j in range(len(ray)):
+            hit = plane_box_hit(dec[j], ray[j], near, far, lower[j], upper[j], cfg, ordered)
+            anyHit |= hit
+            if stats:
+                rayBits |= dr.select(hit, UInt32(1 << j), 0)
+        m = child_byte(words.meta, c)
+        inner = (m & 0x18) == 0x18
+        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+        hitmask |= dr.select(anyHit, (m >> 5) << bitIndex, 0)
+        if stats:
+            leafMask |= dr.select(anyHit & ~inner & (m != 0), UInt32(1) << c, 0)
+        c += 1
+    rays_in = dr.popcnt(rayBits) if stats else None
+    return hitmask, leafMask, rays_in
+
+
+def ray_intervals(words, ray, hitT, active, cfg):
+    """(dec, lower, upper) per ray: the node decoded for it, and its t interval as the box
+    test compares it (float bits with int_minmax); an inactive ray's is empty (entry +max, exit
+    -max), so that no child test reads its mask."""
+    t = backend()
+    dec = [decode_for_ray(words, r.idir, r.ood) for r in ray]
+    if cfg.int_minmax:
+        empty = (t.Int32(0x7FFFFFFF), t.Int32(-0x80000000))
+    else:
+        empty = (t.Float(dr.inf), t.Float(-dr.inf))
+    lower = [dr.select(a, _bits(r.tmin, cfg), empty[0]) for r, a in zip(ray, active)]
+    upper = [dr.select(a, _bits(h, cfg), empty[1]) for h, a in zip(hitT, active)]
+    return dec, lower, upper
+
+
+def plane_box_hit(d, r, near, far, lower, upper, cfg, ordered: bool):
+    """Whether ray ``r`` (``d``: the node decoded for it) meets the child box of the ``near`` /
+    ``far`` planes within its interval [lower, upper]; conservative for the tests on vertices
+    (child_hits)."""
+    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
+        slab = lambda q, a: (dr.fma(q, d.scale[a], d.n0[a]) - r.o[a]) * r.idir[a]
+    else:
+        slab = lambda q, a: dr.fma(q, d.adj_idir[a], d.adj_orig[a])
+    tnear = [slab(near[a], a) for a in range(3)]
+    tfar = [slab(far[a], a) for a in range(3)]
+    if not ordered:
+        tnear, tfar = [vmin(x, y) for x, y in zip(tnear, tfar)], [vmax(x, y) for x, y in zip(tnear, tfar)]
+    tnear = [_bits(x, cfg) for x in tnear]
+    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
+        tfar = [x * CONSERVATIVE for x in tfar]
+    tfar = [_bits(x, cfg) for x in tfar]
+    entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
+    exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
+    return entry <= exit_
+
+
+def _bits(x, cfg):
+    return dr.reinterpret_array(backend().Int32, x) if cfg.int_minmax else x
 
 def node_hits(words, signs, ray, octinv, hitT, active, cfg, stats: bool):
     """packet_hits of a fetched node: each ray converting the plane bytes itself, or with
@@ -147,10 +190,11 @@ def node_hits(words, signs, ray, octinv, hitT, active, cfg, stats: bool):
 def packet_plane_hits(words, planes, mixed, ray, octinv, hitT, active, cfg, stats: bool):
     """shared_plane_hits in the first ray's order where every ray has its signs, else (a
     branch, taken where a SIMD group holds a packet of mixed signs) ordered per ray."""
+    test = shared_plane_hits_loop if cfg.child_loop else shared_plane_hits
     if mixed:
-        hitmask, leafMask, rays_in = shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats, False)
+        hitmask, leafMask, rays_in = test(words, planes, ray, octinv, hitT, active, cfg, stats, False)
     else:
-        hitmask, leafMask, rays_in = shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats, True)
+        hitmask, leafMask, rays_in = test(words, planes, ray, octinv, hitT, active, cfg, stats, True)
     return hitmask, leafMask, rays_in
 
 
