@@ -82,6 +82,23 @@ def test_packet_counters(layout):
     assert 0.0 < share.min() and share.max() <= 1.0
 
 
+def test_child_loop_counts_what_the_unrolled_children_count():
+    """child_loop changes the form of the packet_planes kernels, not their work: every counter
+    of every ray as the unrolled kernel's, closest and any hit."""
+    v, f = soup(36)
+    o, d = rays(36, 1600, v)
+    d[200:264] *= np.array([-1.0, 1.0, -1.0], np.float32)   # packets whose rays' octants differ
+    acc = dk.pack(dk.build(v, f, cache=False), "cwbvh8")
+    base = "baseline:layout=cwbvh8:packet=8:packet_planes=true:int_minmax=true"
+    for any_hit in (False, True):
+        a, b = (dk.trace(acc, dk.Rays.from_numpy(o, d), spec, any_hit=any_hit, stats=True)
+                for spec in (base, base + ":child_loop=true"))
+        assert np.array_equal(a.numpy()["t"], b.numpy()["t"]) and np.array_equal(a.numpy()["tri"], b.numpy()["tri"])
+        for k in a.stats:
+            assert np.array_equal(np.array(a.stats[k]), np.array(b.stats[k])), (k, any_hit)
+        assert np.array(a.stats["packet_rays"]).sum() > 0
+
+
 @pytest.mark.parametrize("spec, match", [
     ("baseline:packet=3", "packet=3 is invalid; valid values: 1, 4, 8, 16"),
     ("kepler:packet=8", "packet=8 is built for loop='while_while', postpone=0"),
