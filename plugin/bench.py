@@ -134,13 +134,14 @@ def work_counters(inter, batches, any_hit: bool) -> dict:
         c = inter.counters(p, any_hit)
         for k, v in c.items():
             sums[k] = sums.get(k, 0) + int(dr.sum(dr.uint64_array_t(type(v))(v))[0])
-        it = np.array(c["iterations"], np.float64)
+        # A lane of a packet kernel traces K rays, each charged the packet's iterations: one per lane.
+        it = np.array(c["iterations"], np.float64)[::inter.cfg.packet]
         groups = it[:len(it) // width * width].reshape(-1, width)
         busy, slots = busy + groups.sum(), slots + groups.max(axis=1).sum() * width
         n += len(b)
     counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
     if not inter.cfg.persistent and slots:
-        # Loop iterations of each ray over those of the slowest ray of its SIMD vector
+        # Loop iterations of each lane over those of the slowest lane of its SIMD vector
         # (LLVM: the target's width) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.
         counters["simd_efficiency_estimate"] = busy / slots
         counters["simd_width"] = width

@@ -161,3 +161,17 @@ def test_packet_planes_changes_the_cwbvh8_packet_kernels_only(flag):
         for any_hit in (False, True):
             same = kernels(acc, r, base, any_hit) == kernels(acc, r, base.replace(**{flag: True}), any_hit)
             assert same != differs, (layout, packet, any_hit)
+
+
+def test_bench_simd_efficiency_of_packets_groups_lanes_not_rays(tmp_path):
+    """A packet kernel's lane traces K rays, each charged the packet's iterations: the SIMD
+    efficiency estimate groups lanes (one value a packet), not K-ray runs of equal counts,
+    which would read exactly 1 for packets of 16 on 8 or 16 lanes."""
+    import json
+    from travlab.plugin.cli import main
+    out = tmp_path / "b.json"
+    assert main(["bench", "hall:30k", "--res", "64x48", "--rays", "primary", "--repeats", "1", "--warmup", "0",
+                 "--configs", "baseline:layout=cwbvh8:packet=16,baseline:layout=cwbvh8", "--json", str(out)]) == 0
+    packets, per_ray = (r["stats"] for r in json.loads(out.read_text())["runs"])
+    assert 0.3 < packets["simd_efficiency_estimate"] < 0.99
+    assert 0.3 < per_ray["simd_efficiency_estimate"] < 1.0
