@@ -221,3 +221,19 @@ def test_jit_profile_samples_the_trace_kernel(tmp_path):
     assert 0 < mine["thread_utilisation"] <= 1.2 and abs(sum(mine["jit_classes"].values()) - 1) < 1e-3
     assert prof.main(["--from-raw", str(raw), "--out", str(again)]) == 0
     assert [r["jit_classes"] for r in json.loads(again.read_text())["rows"]] == [r["jit_classes"] for r in rows]
+
+
+def test_coherence_probe_times_each_ray_set_against_embree(tmp_path):
+    """tools/coherence_probe.py on a small scene: each ray set has a row per config with both
+    intersectors' rates and the same hits as Mitsuba, and one ray repeated gives every ray that
+    ray's path (the counters of a single ray, the same for packets and per ray)."""
+    import json
+    out = tmp_path / "c.json"
+    assert tool("coherence_probe").main(["hall:30k", "--res", "64x48", "--configs", "auto,auto:packet=1",
+                                         "--rounds", "1", "--repeats", "1", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["rays"], r["config"]) for r in rows] == [(s, c) for s in ("image", "tile repeated", "one ray repeated")
+                                                        for c in ("auto", "auto:packet=1")]
+    assert all(r["mrays_per_s"] > 0 and r["mitsuba_mrays_per_s"] > 0 and r["hit_agreement"] == 1.0 for r in rows)
+    one = [r for r in rows if r["rays"] == "one ray repeated"]
+    assert one[0]["inner_nodes_per_ray"] == one[1]["inner_nodes_per_ray"] > 0
