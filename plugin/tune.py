@@ -105,7 +105,7 @@ def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
             per_ray_type[ray_type] = {"packet": top["packet"],
                                       **{k: getattr(TraversalConfig(), k) for k in PACKET_NEEDS
                                          if k in best and k not in top}}
-    rows += tune_packet_planes(refs, opts, best, per_ray_type, progress, log)
+    rows += tune_packet_kernel_flags(refs, opts, best, per_ray_type, progress, log)
     return per_ray_type, rows
 
 
@@ -114,7 +114,7 @@ def tune_per_ray_type(refs, opts, best: dict, progress=None, log=print):
 PACKET_KERNEL_FLAGS = ("packet_planes", "child_loop")
 
 
-def tune_packet_planes(refs, opts, best: dict, per_ray_type: dict, progress=None, log=print):
+def tune_packet_kernel_flags(refs, opts, best: dict, per_ray_type: dict, progress=None, log=print):
     """The rows of timing packet_planes, then child_loop, on each ray type that traces 8-wide
     packets (they have no effect on other kernels), with and without, one step each; sets each
     in ``per_ray_type`` where it wins by more than 1%."""

@@ -59,8 +59,8 @@ def probe(ref, opts, configs, rounds: int, tile: int, log=print) -> list[dict]:
         embree_ms, embree_hits = results.pop("mitsuba")
         for spec, (ms, hits) in results.items():
             agree = float(np.mean(hits[0]["hit"] == embree_hits[0]["hit"]))
-            inter = timings[spec].inter
-            work = {k: float(np.mean(np.array(v))) for k, v in inter.counters(inter.prepare(rays), False).items()}
+            timing = timings[spec]
+            work = {k: float(np.mean(np.array(v))) for k, v in timing.inter.counters(timing.prepared[0], False).items()}
             row = {"scene": ref.name, "rays": name, "count": n, "tile": tile if name == "tile repeated" else None,
                    "config": spec, "mrays_per_s": n / ms / 1e3, "mitsuba_mrays_per_s": n / embree_ms / 1e3,
                    "ratio": embree_ms / ms, "hit_agreement": agree,

@@ -89,19 +89,11 @@ def shared_plane_hits(words, planes, ray, octinv, hitT, active, cfg, stats: bool
     hitmask, leafMask, rays_in = dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes), dr.zeros(UInt32, lanes)
     rayHit = [dr.zeros(t.Bool, lanes) for _ in ray] if stats else None
     for c in range(WIDTH):
-        near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
-        anyHit = dr.zeros(t.Bool, lanes)
-        for j, r in enumerate(ray):
-            hit = plane_box_hit(dec[j], r, near, far, lower[j], upper[j], cfg, ordered)
-            anyHit |= hit
-            if stats:
-                rayHit[j] |= hit
-        m = child_byte(words.meta, c)
-        inner = (m & 0x18) == 0x18
-        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
-        hitmask |= dr.select(anyHit, (m >> 5) << bitIndex, 0)
+        hits, bits, leaf = test_child(words, planes, c, dec, ray, lower, upper, octinv, cfg, ordered)
+        hitmask |= bits
         if stats:
-            leafMask |= dr.select(anyHit & ~inner & (m != 0), 1 << c, 0)
+            rayHit = [h | hit for h, hit in zip(rayHit, hits)]
+            leafMask |= dr.select(leaf, 1 << c, 0)
     if stats:
         for hit in rayHit:
             rays_in += dr.select(hit, 1, 0)
@@ -120,22 +112,31 @@ def shared_plane_hits_loop(words, planes, ray, octinv, hitT, active, cfg, stats:
     rayBits = dr.zeros(UInt32, lanes)
     c = dr.zeros(UInt32, lanes)
     while c < WIDTH:
-        near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
-        anyHit = dr.zeros(backend().Bool, lanes)
-        for j in range(len(ray)):
-            hit = plane_box_hit(dec[j], ray[j], near, far, lower[j], upper[j], cfg, ordered)
-            anyHit |= hit
-            if stats:
-                rayBits |= dr.select(hit, UInt32(1 << j), 0)
-        m = child_byte(words.meta, c)
-        inner = (m & 0x18) == 0x18
-        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
-        hitmask |= dr.select(anyHit, (m >> 5) << bitIndex, 0)
+        hits, bits, leaf = test_child(words, planes, c, dec, ray, lower, upper, octinv, cfg, ordered)
+        hitmask |= bits
         if stats:
-            leafMask |= dr.select(anyHit & ~inner & (m != 0), UInt32(1) << c, 0)
+            for j in range(len(hits)):
+                rayBits |= dr.select(hits[j], UInt32(1 << j), 0)
+            leafMask |= dr.select(leaf, UInt32(1) << c, 0)
         c += 1
     rays_in = dr.popcnt(rayBits) if stats else None
     return hitmask, leafMask, rays_in
+
+
+def test_child(words, planes, c, dec, ray, lower, upper, octinv, cfg, ordered: bool):
+    """(hits, bits, leaf): child ``c`` (a slot, or per lane) of the packet's ``planes`` tested
+    against each ray (``dec``, ``lower``, ``upper``: ray_intervals), the child's group bits where
+    any ray hits it, and whether it is a leaf some ray hits (for the counters)."""
+    near, far = plane_floats(planes[0], c), plane_floats(planes[1], c)
+    anyHit = dr.zeros(backend().Bool, dr.width(octinv))
+    hits = []
+    for j, r in enumerate(ray):
+        hits.append(plane_box_hit(dec[j], r, near, far, lower[j], upper[j], cfg, ordered))
+        anyHit |= hits[j]
+    m = child_byte(words.meta, c)
+    inner = (m & 0x18) == 0x18
+    bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+    return hits, dr.select(anyHit, (m >> 5) << bitIndex, 0), anyHit & ~inner & (m != 0)
 
 
 def ray_intervals(words, ray, hitT, active, cfg):
