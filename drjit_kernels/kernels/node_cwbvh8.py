@@ -209,50 +209,64 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
     conversion and one FMA (on the H100, ptxas turns the byte extraction and conversion
     into fewer instructions than a magic-number float trick needs: results/cuda/
     cwbvh8_variants.json, "convert" is this form). For the tests on vertices
-    (precision.CONSERVATIVE_BOX_TESTS) the box test is conservative, as ray_box's: each plane
-    ``p + q * scale`` is formed in float32 (it still encloses the real box, rounding being
-    monotonic), its slab distance is ``(plane - o) * idir``, and the far end is widened by
-    CONSERVATIVE."""
+    (precision.CONSERVATIVE_BOX_TESTS) the box test is conservative, as ray_box's
+    (slab_distance, interval_hit)."""
     t = backend()
-    UInt32, Int32, Float = t.UInt32, t.Int32, t.Float
-    idir, tmin, int_minmax = ray.idir, ray.tmin, cfg.int_minmax
-    o = ray.o if cfg.triangle_test in CONSERVATIVE_BOX_TESTS else None
-    n0, scale, adj_idir, adj_orig, imask, childBase, triBase, meta, near, far = node
-    if o is None:
-        slab = lambda q, a: dr.fma(q, adj_idir[a], adj_orig[a])
-    else:
-        slab = lambda q, a: (dr.fma(q, scale[a], n0[a]) - o[a]) * idir[a]
-
-    if int_minmax:
-        i = lambda x: dr.reinterpret_array(Int32, x)
-        lower, upper = i(tmin), i(hitT)
-    else:
-        i = lambda x: x
-        lower, upper = tmin, hitT
+    UInt32, Float = t.UInt32, t.Float
+    slab = slab_distance(node, ray, cfg)
+    lower, upper = box_bits(ray.tmin, cfg), box_bits(hitT, cfg)
     width = dr.width(octinv)
     hitmask = dr.zeros(UInt32, width)
     leafHits = dr.zeros(UInt32, width) if stats else None
     for c in range(WIDTH):
         h, shift = c // 4, 8 * (c % 4)
         byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
-        tnear = [i(slab(byte(near, a), a)) for a in range(3)]
-        tfar = [slab(byte(far, a), a) for a in range(3)]
-        if o is not None:
-            tfar = [x * CONSERVATIVE for x in tfar]
-        tfar = [i(x) for x in tfar]
-        entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
-        exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
-        hit = entry <= exit_
+        tnear = [box_bits(slab(byte(node.near, a), a), cfg) for a in range(3)]
+        tfar = [slab(byte(node.far, a), a) for a in range(3)]
+        hit = interval_hit(tnear, tfar, lower, upper, cfg)
         if active is not None:
             hit &= active
-        # Inner children: bit 24 + (slot ^ octinv); leaves: their triangles' unary mask.
-        m = (meta[h] >> shift) & 0xFF
-        inner = (m & 0x18) == 0x18
-        bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
-        hitmask |= dr.select(hit, (m >> 5) << bitIndex, 0)
+        m = (node.meta[h] >> shift) & 0xFF
+        inner, bits = group_bits(m, octinv, hit)
+        hitmask |= bits
         if stats:
             leafHits += dr.select(hit & ~inner & (m != 0), 1 << c if leaf_mask else 1, 0)
     return hitmask, leafHits
+
+
+def slab_distance(node: WideNode, ray, cfg):
+    """(q, axis) -> the slab distance of plane byte ``q`` (a float) of ``node`` along ``ray``:
+    ``q * scale * idir + (p - o) * idir`` in one FMA, or for the tests on vertices
+    (precision.CONSERVATIVE_BOX_TESTS) ``(plane - o) * idir`` of the plane ``p + q * scale``
+    formed in float32, which still encloses the real box, rounding being monotonic."""
+    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
+        return lambda q, a: (dr.fma(q, node.scale[a], node.n0[a]) - ray.o[a]) * ray.idir[a]
+    return lambda q, a: dr.fma(q, node.adj_idir[a], node.adj_orig[a])
+
+
+def box_bits(x, cfg):
+    """``x`` as the box test compares it: its float bits as Int32 with int_minmax, else itself."""
+    return dr.reinterpret_array(backend().Int32, x) if cfg.int_minmax else x
+
+
+def interval_hit(tnear, tfar, lower, upper, cfg):
+    """Whether the slabs' entries ``tnear`` (box_bits) and exits ``tfar`` (floats, widened by
+    CONSERVATIVE for the tests on vertices) overlap the ray's [lower, upper] (box_bits)."""
+    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
+        tfar = [x * CONSERVATIVE for x in tfar]
+    tfar = [box_bits(x, cfg) for x in tfar]
+    entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
+    exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
+    return entry <= exit_
+
+
+def group_bits(m, octinv, hit):
+    """(inner, bits) of a child of meta byte ``m``: whether it is an inner child, and where
+    ``hit`` its group bits (inner children: bit 24 + (slot ^ octinv); leaves: their triangles'
+    unary mask), else 0."""
+    inner = (m & 0x18) == 0x18
+    bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
+    return inner, dr.select(hit, (m >> 5) << bitIndex, 0)
 
 
 def packet_planes(w: WideWords, neg) -> tuple:

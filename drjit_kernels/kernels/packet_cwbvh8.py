@@ -26,13 +26,12 @@ import drjit as dr
 from ..backend import backend
 from ..layout.cwbvh8 import ROOT_GROUP, WIDTH
 from ..layout.fetch import fetch4
-from ..precision import CONSERVATIVE_BOX_TESTS
 from .cwbvh8 import NO_INNER, take_nearest
 from .inputs import kernel_inputs
-from .node_cwbvh8 import child_hits, child_order, decode_for_ray, fetch_wide_words, new_stack, new_top, \
-    child_byte, packet_planes, plane_floats, pop, visit_wide_node
+from .node_cwbvh8 import box_bits, child_byte, child_hits, child_order, decode_for_ray, fetch_wide_words, \
+    group_bits, interval_hit, new_stack, new_top, packet_planes, plane_floats, pop, slab_distance, visit_wide_node
 from .packet import PACKET_COUNTERS, any_of, packet_results, packet_rays, test_packet_record
-from .ray_box import CONSERVATIVE, vmax, vmin
+from .ray_box import vmax, vmin
 from .syntax import syntax
 
 
@@ -134,9 +133,8 @@ def test_child(words, planes, c, dec, ray, lower, upper, octinv, cfg, ordered: b
         hits.append(plane_box_hit(dec[j], r, near, far, lower[j], upper[j], cfg, ordered))
         anyHit |= hits[j]
     m = child_byte(words.meta, c)
-    inner = (m & 0x18) == 0x18
-    bitIndex = dr.select(inner, m ^ octinv, m) & 0x1F
-    return hits, dr.select(anyHit, (m >> 5) << bitIndex, 0), anyHit & ~inner & (m != 0)
+    inner, bits = group_bits(m, octinv, anyHit)
+    return hits, bits, anyHit & ~inner & (m != 0)
 
 
 def ray_intervals(words, ray, hitT, active, cfg):
@@ -149,8 +147,8 @@ def ray_intervals(words, ray, hitT, active, cfg):
         empty = (t.Int32(0x7FFFFFFF), t.Int32(-0x80000000))
     else:
         empty = (t.Float(dr.inf), t.Float(-dr.inf))
-    lower = [dr.select(a, _bits(r.tmin, cfg), empty[0]) for r, a in zip(ray, active)]
-    upper = [dr.select(a, _bits(h, cfg), empty[1]) for h, a in zip(hitT, active)]
+    lower = [dr.select(a, box_bits(r.tmin, cfg), empty[0]) for r, a in zip(ray, active)]
+    upper = [dr.select(a, box_bits(h, cfg), empty[1]) for h, a in zip(hitT, active)]
     return dec, lower, upper
 
 
@@ -158,25 +156,13 @@ def plane_box_hit(d, r, near, far, lower, upper, cfg, ordered: bool):
     """Whether ray ``r`` (``d``: the node decoded for it) meets the child box of the ``near`` /
     ``far`` planes within its interval [lower, upper]; conservative for the tests on vertices
     (child_hits)."""
-    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
-        slab = lambda q, a: (dr.fma(q, d.scale[a], d.n0[a]) - r.o[a]) * r.idir[a]
-    else:
-        slab = lambda q, a: dr.fma(q, d.adj_idir[a], d.adj_orig[a])
+    slab = slab_distance(d, r, cfg)
     tnear = [slab(near[a], a) for a in range(3)]
     tfar = [slab(far[a], a) for a in range(3)]
     if not ordered:
         tnear, tfar = [vmin(x, y) for x, y in zip(tnear, tfar)], [vmax(x, y) for x, y in zip(tnear, tfar)]
-    tnear = [_bits(x, cfg) for x in tnear]
-    if cfg.triangle_test in CONSERVATIVE_BOX_TESTS:
-        tfar = [x * CONSERVATIVE for x in tfar]
-    tfar = [_bits(x, cfg) for x in tfar]
-    entry = vmax(vmax(tnear[0], tnear[1]), vmax(tnear[2], lower))
-    exit_ = vmin(vmin(tfar[0], tfar[1]), vmin(tfar[2], upper))
-    return entry <= exit_
+    return interval_hit([box_bits(x, cfg) for x in tnear], tfar, lower, upper, cfg)
 
-
-def _bits(x, cfg):
-    return dr.reinterpret_array(backend().Int32, x) if cfg.int_minmax else x
 
 def node_hits(words, signs, ray, octinv, hitT, active, cfg, stats: bool):
     """packet_hits of a fetched node: each ray converting the plane bytes itself, or with
