@@ -29,7 +29,8 @@ def canonical_rays(rays: Rays, origin=(0.0, 0.0, 0.0)):
     rounding, none where the origin is near the scene) and -0.0 in them becomes +0.0; tmin
     is clamped to +0 (rays start at the origin at the earliest). A ray with a non-finite
     origin or direction, a zero direction, a NaN tmin or tmax, or tmax <= tmin is invalid:
-    it returns a miss without traversal.
+    it returns a miss without traversal. An invalid ray's tmax is 0, so that ``tmax > tmin``
+    says whether a ray is valid (persistent.load_ray reads it so for packets).
     """
     t = backend()
     o = t.Array3f(rays.o)
@@ -41,7 +42,7 @@ def canonical_rays(rays: Rays, origin=(0.0, 0.0, 0.0)):
     tmax = t.Float(rays.tmax)
     finite = dr.all(dr.isfinite(o)) & dr.all(dr.isfinite(d))
     valid = finite & (dr.squared_norm(d) > 0.0) & (tmax > tmin) & ~dr.isnan(t.Float(rays.tmin))
-    return o, d, tmin, tmax, valid
+    return o, d, tmin, dr.select(valid, tmax, 0.0), valid
 
 
 def check_accel(accel, cfg: TraversalConfig):

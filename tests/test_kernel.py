@@ -149,6 +149,23 @@ def test_invalid_rays_miss(layout):
     assert not h["hit"].any()
 
 
+def test_canonical_rays_validity_is_their_interval():
+    """The packet kernels read a ray's validity as tmax > tmin (persistent.load_ray): canonical
+    rays must say the same as their valid mask on every kind of invalid ray."""
+    from travlab.drjit_kernels.trace import canonical_rays
+    nan, inf = np.float32(np.nan), np.float32(np.inf)
+    o = np.array([[0, 0, 0], [nan, 0, 0], [inf, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0],
+                  [0, 0, 0], [1e30, -1e30, 0]], np.float32)
+    d = np.array([[1, 0, 0], [1, 0, 0], [1, 0, 0], [0, 0, 0], [nan, 1, 0], [-inf, 0, 0], [0, 1, 0], [0, 1, 0],
+                  [0, 1, 0], [0, 0, -1]], np.float32)
+    tmin = np.array([0, 0, 0, 0, 0, 0, nan, 5, -3, 0], np.float32)
+    tmax = np.array([inf, 1, 1, 1, 1, 1, 1, 5, nan, 1e-30], np.float32)
+    _, _, cmin, cmax, valid = canonical_rays(dk.Rays.from_numpy(o, d, tmin, tmax))
+    valid = np.array(valid)
+    assert valid.tolist() == [True, False, False, False, False, False, False, False, False, True]
+    assert ((np.array(cmax) > np.array(cmin)) == valid).all()
+
+
 def test_shape_errors():
     with pytest.raises(ValueError, match="shape"):
         dk.Rays.from_numpy(np.zeros((4, 2)), np.zeros((4, 2)))

@@ -49,7 +49,8 @@ def packet_rays(rays, cfg):
     ray, hitT, hitAddr, active = [], [], [], []
     for j in range(K):
         index = lane * K + j
-        r = RayState(**dict(zip(RayState.DRJIT_STRUCT, load_ray(rays, index, index < n, cfg.triangle_test))))
+        r = RayState(**dict(zip(RayState.DRJIT_STRUCT, load_ray(rays, index, index < n, cfg.triangle_test,
+                                                                  valid_from_interval=True))))
         ray.append(r)
         hitT.append(t.Float(r.tmax))
         hitAddr.append(dr.full(t.Int32, -1, lanes))

@@ -55,15 +55,20 @@ def ray_constants(o, d, tmin, tmax, valid, triangle_test: str):
     return o, d, tmin, tmax, valid, idir, o * idir, ray_setup(triangle_test, d)
 
 
-def load_ray(rays, index, active, triangle_test: str):
-    """ray_constants of ray ``index`` (of ``rays`` = (o, d, tmin, tmax, valid)) for the lanes
-    in ``active``; inactive lanes get an invalid ray."""
+def load_ray(rays, index, active, triangle_test: str, valid_from_interval: bool = False):
+    """ray_constants of ray ``index`` (of ``rays`` = (o, d, tmin, tmax, valid), as
+    trace.canonical_rays gives them) for the lanes in ``active``; inactive lanes get an invalid
+    ray. ``valid_from_interval``: validity read as ``tmax > tmin`` (canonical rays' invariant)
+    instead of from the Bool array, whose gather the LLVM backend emits lane by lane."""
     t = backend()
     o_all, d_all, tmin_all, tmax_all, valid_all = rays
     o = dr.gather(t.Array3f, o_all, index, active)
     d = dr.gather(t.Array3f, d_all, index, active)
     tmin = dr.gather(t.Float, tmin_all, index, active)
     tmax = dr.gather(t.Float, tmax_all, index, active)
-    valid = dr.gather(t.Bool, valid_all, index, active) & active
+    if valid_from_interval:
+        valid = (tmax > tmin) & active
+    else:
+        valid = dr.gather(t.Bool, valid_all, index, active) & active
     d = dr.select(valid, d, t.Array3f(1.0, 1.0, 1.0))
     return ray_constants(o, d, tmin, tmax, valid, triangle_test)
