@@ -31,6 +31,7 @@ def set_backend(name: str, ad: bool = True) -> types.SimpleNamespace:
             Float=mod.Float, UInt32=mod.UInt32, Int32=mod.Int32, Bool=mod.Bool,
             Array2f=mod.Array2f, Array3f=mod.Array3f, Array4f=mod.Array4f,
             Array4i=mod.Array4i, Array4u=mod.Array4u, Array3u=mod.Array3u, ArrayXf=mod.ArrayXf,
+            ArrayXi=mod.ArrayXi, ArrayXu=mod.ArrayXu,
             Texture2f=getattr(mod, "Texture2f", None),
             TensorXf=mod.TensorXf,
         )

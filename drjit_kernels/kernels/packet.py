@@ -86,23 +86,23 @@ def test_packet_record(cfg, r0, r1, r2, addr, ray, hitT, hitAddr, active, any_hi
 def packet_results(hitT, hitAddr, count, n: int, stats: bool):
     """(hitT, hitAddr, counters, None) per ray from a packet loop's K outputs per lane.
 
-    The loop runs once (its K outputs per lane evaluated together), then ray i = lane * K + j
-    picks its values: scattering the K outputs one after another into one array would
-    evaluate the loop once per scatter."""
+    Ray i = lane * K + j takes output j of its lane: ``dr.ravel`` of the K outputs writes them
+    interleaved from the trace kernel itself (one kernel; K scatters into one array would
+    evaluate the loop once per scatter, and a gather kernel after the loop cost sibenik's camera
+    rays 7% of their trace), each lane's counters once per ray. A partial last packet's
+    outputs past ray n are cut off, after evaluation: Dr.Jit 1.5's ``dr.reshape(..., shrink=True)``
+    of a ravel not yet evaluated reads memory the scatters have not written
+    (tools/repro/drjit_shrink_ravel.py)."""
     t = backend()
-    UInt32, Int32 = t.UInt32, t.Int32
     K = len(hitT)
-    dr.eval(hitT, hitAddr, count)
-    i = dr.arange(UInt32, n)
-    owner, j = i // K, i % K
-    outCount = None
-    outT = dr.gather(t.Float, hitT[K - 1], owner)
-    outAddr = dr.gather(Int32, hitAddr[K - 1], owner)
-    for k in range(K - 1):
-        outT = dr.select(j == k, dr.gather(t.Float, hitT[k], owner), outT)
-        outAddr = dr.select(j == k, dr.gather(Int32, hitAddr[k], owner), outAddr)
-    if stats:
-        outCount = [dr.gather(UInt32, c, owner) for c in count]
+    outT = dr.ravel(t.ArrayXf(*hitT))
+    outAddr = dr.ravel(t.ArrayXi(*hitAddr))
+    outCount = [dr.ravel(t.ArrayXu(*([c] * K))) for c in count] if stats else None
+    if dr.width(outT) != n:
+        dr.eval(outT, outAddr, outCount)
+        cut = lambda x: dr.reshape(type(x), x, n, shrink=True)
+        outT, outAddr = cut(outT), cut(outAddr)
+        outCount = [cut(c) for c in outCount] if stats else None
     return outT, outAddr, dict(zip(PACKET_COUNTERS, outCount)) if stats else None, None
 
 
