@@ -1,7 +1,8 @@
 """On a CUDA device: the kernels give float64 brute force's closest hits with cuda_ad_rgb, and the
 same hits as with llvm_ad_rgb where this Mitsuba build has that variant too, for every loop and
-layout (each variant in its own process, as Mitsuba's variants do not mix). Skipped where no CUDA
-device and cuda_ad_rgb variant are available."""
+layout, and for packets (on 19,997 of the rays, so that every packet size ends on a partial packet;
+each variant in its own process, as Mitsuba's variants do not mix). Skipped where no CUDA device
+and cuda_ad_rgb variant are available."""
 
 from __future__ import annotations
 
@@ -26,15 +27,19 @@ TRACE = textwrap.dedent("""
     from checks import rays, soup
     v, f = soup(3, m=2000)
     o, d = rays(3, 20000, v)
+    PARTIAL = 19997
     bvh = dk.build(v, f, cache=False)
     out = {}
     for spec in ("baseline", "baseline:loop=if_if:int_minmax=true", "kepler:persistent=true",
                  "baseline:layout=cwbvh8:int_minmax=true", "baseline:layout=cwbvh8:loop=if_if",
                  "baseline:node_fetch=texture:triangle_fetch=texture",
                  "baseline:node_fetch=words:triangle_fetch=words",
-                 "baseline:triangle_test=watertight"):
+                 "baseline:triangle_test=watertight", "baseline:packet=4",
+                 "baseline:layout=cwbvh8:int_minmax=true:stack_top=3:packet=8:packet_planes=true:child_loop=true",
+                 "baseline:layout=cwbvh8:packet=16"):
         cfg = parse_config_spec(spec)
-        h = dk.trace(dk.pack(bvh, layout=cfg.layout), dk.Rays.from_numpy(o, d), cfg).numpy()
+        n = PARTIAL if cfg.packet > 1 else len(o)
+        h = dk.trace(dk.pack(bvh, layout=cfg.layout), dk.Rays.from_numpy(o[:n], d[:n]), cfg).numpy()
         out[spec + "/hit"], out[spec + "/tri"], out[spec + "/t"] = h["hit"], h["tri"], h["t"]
     np.savez(sys.argv[2], **out)
 """)
@@ -66,7 +71,8 @@ def test_cuda_hits_equal_brute_force_and_llvm_hits(tmp_path):
     cuda = results["cuda_ad_rgb"]
     specs = sorted({k.rsplit("/", 1)[0] for k in cuda.files})
     for spec in specs:
-        bad = unexplained_mismatches(o, d, 0.0, np.inf, v, f, cuda[spec + "/hit"], cuda[spec + "/tri"],
+        n = len(cuda[spec + "/hit"])
+        bad = unexplained_mismatches(o[:n], d[:n], 0.0, np.inf, v, f, cuda[spec + "/hit"], cuda[spec + "/tri"],
                                      cuda[spec + "/t"])
         assert len(bad) == 0, (spec, bad[:10])
         if "llvm_ad_rgb" in results:
