@@ -140,6 +140,9 @@ def work_counters(inter, batches, any_hit: bool) -> dict:
         busy, slots = busy + groups.sum(), slots + groups.max(axis=1).sum() * width
         n += len(b)
     counters = {f"{k}_per_ray": v / max(n, 1) for k, v in sums.items()}
+    if "packet_rays" in sums and sums.get("inner_nodes"):
+        # Each ray carries its packet's counts, so the ratio of the sums is the packets' own.
+        counters["packet_utilisation"] = sums["packet_rays"] / (inter.cfg.packet * sums["inner_nodes"])
     if not inter.cfg.persistent and slots:
         # Loop iterations of each lane over those of the slowest lane of its SIMD vector
         # (LLVM: the target's width) or warp (CUDA: 32): an estimate of the paper's SIMD efficiency.

@@ -27,7 +27,11 @@ AOVs (channels after R, G, B): ``t`` (camera-ray hit distance, 0 on a miss) and
 ``triangle_id`` (travlab's global triangle id, -1 on a miss), both of each pixel's first
 camera sample, which goes through the pixel centre; with ``stats=true`` also
 ``inner_nodes``, ``leaves``, ``triangle_tests`` and ``iterations``: the kernel's counts summed
-over all rays of a camera sample (the camera ray and its secondary rays), averaged over spp.
+over all rays of a camera sample (the camera ray and its secondary rays), averaged over spp;
+and where a ray type traces packets (``packet`` > 1), ``packet_utilisation``: over the pixel's
+rays that packets traced, the share of a packet's rays that hit a child of each node it visits
+(packet_rays / (K * inner_nodes), the packet analogue of the paper's SIMD efficiency; NaN where
+no packet traced any of them).
 
 The integrator returns what Mitsuba's film develops, so ``mi.render`` gives a TensorXf of
 shape (H, W, 3 + AOVs) and ``film.bitmap()`` / ``film.write()`` work as usual.
@@ -57,13 +61,16 @@ from .primary_rays import camera_rays
 NAME = "traversal"
 AOVS = ("t", "triangle_id")
 STATS_AOVS = ("inner_nodes", "leaves", "triangle_tests", "iterations")
+#: the AOV of packet kernels' utilisation (with stats, where a ray type traces packets).
+PACKET_AOV = "packet_utilisation"
 #: Mitsuba's default ray length, the "unbounded" length of diffuse rays for both intersectors.
 UNBOUNDED = 3.4028234663852886e38
 
 
-def channel_names(stats: bool = False) -> tuple:
-    """The channels of a rendered image, in order: R, G, B, then the AOVs."""
-    return ("R", "G", "B") + AOVS + (STATS_AOVS if stats else ())
+def channel_names(stats: bool = False, packets: bool = False) -> tuple:
+    """The channels of a rendered image, in order: R, G, B, then the AOVs (``packets``: a ray
+    type of the render traces packets)."""
+    return ("R", "G", "B") + AOVS + (STATS_AOVS + ((PACKET_AOV,) if packets else ()) if stats else ())
 
 
 # -- properties --------------------------------------------------------------------------
@@ -184,8 +191,14 @@ def _occluded(inter, rays, stats: bool):
 
 
 def _counters(inter, prepared, any_hit: bool) -> dict:
+    """Per-ray counters as numpy; a packet kernel's also as packet_rays and its node slots
+    (K * inner_nodes), the two sums of the packet utilisation."""
     c = inter.counters(prepared, any_hit)
-    return {k: np.array(c[k]) for k in STATS_AOVS}
+    out = {k: np.array(c[k]) for k in STATS_AOVS}
+    if "packet_rays" in c:
+        out["packet_rays"] = np.array(c["packet_rays"])
+        out["packet_slots"] = inter.cfg.packet * out["inner_nodes"]
+    return out
 
 
 # -- rendering ----------------------------------------------------------------------------
@@ -232,6 +245,9 @@ def _make_class():
             self.samples = opts["samples"]
             self.reference = opts["reference"]
             self.stats = opts["stats"]
+            #: whether a ray type this render traces (camera rays and self.rays) runs packets.
+            self.packets = not opts["reference"] and any(
+                self.configs[r].packet > 1 for r in ("primary", self.rays))
             self.sort = opts["sort"]
             self.skip_unsupported = opts["skip_unsupported"]
             self.drop_nonfinite = opts["drop_nonfinite"]
@@ -244,10 +260,10 @@ def _make_class():
             self.last_render = {}
 
         def aov_names(self):
-            return list(AOVS + (STATS_AOVS if self.stats else ()))
+            return list(channel_names(self.stats, self.packets)[3:])
 
         def channel_names(self):
-            return channel_names(self.stats)
+            return channel_names(self.stats, self.packets)
 
         def to_string(self):
             flags = ", ".join(f"{k}={v}" for k, v in self.config.flags().items())
@@ -313,7 +329,8 @@ def _make_class():
             alpha = np.zeros(npx)
             t0 = np.zeros(npx, np.float32)
             tri0 = np.full(npx, -1.0, np.float32)
-            stats = {k: np.zeros(npx) for k in STATS_AOVS} if self.stats else {}
+            sums = STATS_AOVS + (("packet_rays", "packet_slots") if self.packets else ())
+            stats = {k: np.zeros(npx) for k in sums} if self.stats else {}
             n_primary = n_secondary = 0
             per_sample = self.samples if self.rays != "primary" else 0
             total = spp * npx * (1 + per_sample)
@@ -367,7 +384,10 @@ def _make_class():
                                 "build_seconds": data.build_seconds,
                                 "skipped_shapes": list(data.soup.skipped)}
             out = {"value": value / spp, "alpha": alpha / spp, "t": t0, "triangle_id": tri0}
-            out.update({k: v / spp for k, v in stats.items()})
+            out.update({k: stats[k] / spp for k in STATS_AOVS if k in stats})
+            if self.stats and self.packets:
+                slots = stats["packet_slots"]
+                out[PACKET_AOV] = np.where(slots > 0, stats["packet_rays"] / np.maximum(slots, 1), np.nan)
             return {k: np.asarray(v, np.float32).reshape(h, w) for k, v in out.items()}
 
     return TraversalIntegrator

@@ -5,8 +5,9 @@ optionally A/B against the same integrator on Mitsuba's own intersector.
                    [--png preview.png] [--heatmap heat.png] [--reference [--diff diff.png]]
 
 EXR channels (float32): R, G, B, t, triangle_id; with --stats or --heatmap also inner_nodes,
-leaves, triangle_tests, iterations; with --reference also ciede2000 (per-pixel difference to
-Mitsuba's image). See plugin/integrator.py for what each channel holds.
+leaves, triangle_tests, iterations, and packet_utilisation where a ray type traces packets; with
+--reference also ciede2000 (per-pixel difference to Mitsuba's image). See plugin/integrator.py for
+what each channel holds.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ import numpy as np
 from .cli_args import RAY_TYPES
 #: the traversal-cost measure of the heat map.
 HEATMAP_LABEL = "inner nodes + triangle tests per pixel"
+#: what ``--heatmap-of`` can map, and the label of each.
+HEATMAP_OF = {"cost": HEATMAP_LABEL,
+              "utilisation": "packet utilisation: share of a packet's rays that hit a child of each node it visits"}
 #: the top of the CIEDE2000 map's colour scale.
 DIFF_VMAX = 10.0
 
@@ -52,6 +56,9 @@ def add_parser(subparsers):
     r.add_argument("--out", metavar="EXR", help="multi-channel EXR of the image and its AOVs")
     r.add_argument("--png", metavar="PNG", help="sRGB preview of the image")
     r.add_argument("--heatmap", metavar="PNG", help=f"heat map of traversal cost ({HEATMAP_LABEL})")
+    r.add_argument("--heatmap-of", choices=tuple(HEATMAP_OF), default="cost",
+                   help="what --heatmap maps: cost (default) or utilisation (packet configs: the share "
+                        "of a packet's rays that hit a child of each node it visits)")
     r.add_argument("--stats", action="store_true", help="add the kernel statistics channels to the EXR")
     r.add_argument("--reference", action="store_true",
                    help="also render with Mitsuba's intersector on the same rays; report CIEDE2000")
@@ -159,6 +166,8 @@ def run(args, console) -> int:
     variant = plugin.use_variant(args.variant)
     ref = resolve(args.scene)
     stats = bool(args.stats or args.heatmap)
+    if args.heatmap_of != "cost" and not args.heatmap:
+        raise ValueError(f"--heatmap-of {args.heatmap_of} needs --heatmap PNG")
 
     with BenchProgress(console) as progress:
         progress.stage(f"{ref.name}: loading scene")
@@ -172,6 +181,10 @@ def run(args, console) -> int:
         base = {k: v for k, v in (own or {}).items() if k not in ("reference", "stats")}
         ao_radius = args.ao_radius or (None if "ao_radius" in base else ref.ao_radius)
         ours = _load_integrator(mi, integrator_dict(args, base, False, stats, ao_radius))
+        if args.heatmap_of == "utilisation" and not ours.packets:
+            raise ValueError(f"--heatmap-of utilisation maps packet kernels, but config {ours.config_name!r} "
+                             f"traces {ours.rays} rays (and camera rays) one per lane; give a config with "
+                             "packet > 1, e.g. --packet 8")
         theirs = _load_integrator(mi, integrator_dict(args, base, True, False, ao_radius)) \
             if args.reference else None
         channels, seconds = _render(mi, scene, ours, args, progress, f"{ref.name} travlab")
@@ -207,11 +220,20 @@ def run(args, console) -> int:
     if args.png:
         image_io.write_png(args.png, np.stack([channels[c] for c in "RGB"], axis=-1))
         written.append(args.png)
-    if args.heatmap:
+    if args.heatmap and args.heatmap_of == "cost":
         cost = channels["inner_nodes"] + channels["triangle_tests"]
         scale = image_io.write_heatmap(args.heatmap, cost, HEATMAP_LABEL,
                                        title=f"{ref.name} {ours.rays}, {ours.config_name}: traversal cost")
         doc["heatmap"] = {"mean_cost": float(cost.mean()), "max_cost": float(cost.max()),
+                          "scale": list(scale)}
+        written.append(args.heatmap)
+    elif args.heatmap:
+        util = channels["packet_utilisation"]
+        scale = image_io.write_heatmap(args.heatmap, util, HEATMAP_OF["utilisation"], cmap="viridis",
+                                       vmin=0.0, vmax=1.0,
+                                       title=f"{ref.name} {ours.rays}, {ours.config_name}: packet utilisation")
+        known = util[np.isfinite(util)]
+        doc["heatmap"] = {"of": "utilisation", "mean_utilisation": float(known.mean()) if known.size else None,
                           "scale": list(scale)}
         written.append(args.heatmap)
     if args.diff:

@@ -17,13 +17,14 @@ def markdown(doc: dict, configs=None) -> str:
     lines = [f"{doc['device']}, {doc['variant']}, travlab {doc['travlab_version']}, "
              f"{doc.get('date', '?')[:10]}; MRays/s, trace kernels only",
              "",
-             "| scene | rays | config | travlab | Mitsuba | ratio | hit agree | tri agree | nodes/ray | tris/ray |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| scene | rays | config | travlab | Mitsuba | ratio | hit agree | tri agree | nodes/ray | tris/ray "
+             "| packet util |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in runs:
         ours, theirs, st = r["mrays_per_s"], r["mitsuba_mrays_per_s"], r.get("stats") or {}
         if ours is None:
             lines.append(f"| {r['scene']} | {r['ray_type']} | {r['config']} | failed: "
-                         f"{r.get('error', '?')} | | | | | | |")
+                         f"{r.get('error', '?')} | | | | | | | |")
             continue
         ratio = f"{ours / theirs:.2f}x" if ours and theirs else "-"
         tri = "-" if r["triangle_agreement"] is None else f"{100 * r['triangle_agreement']:.3f}%"
@@ -31,7 +32,8 @@ def markdown(doc: dict, configs=None) -> str:
             f"| {r['scene']} | {r['ray_type']} | {r['config']} | {ours:.1f} | "
             f"{theirs:.1f} | {ratio} | {100 * r['hit_agreement']:.3f}% | {tri} | "
             f"{st.get('inner_nodes_per_ray', float('nan')):.1f} | "
-            f"{st.get('triangle_tests_per_ray', float('nan')):.1f} |")
+            f"{st.get('triangle_tests_per_ray', float('nan')):.1f} | "
+            + (f"{st['packet_utilisation']:.2f} |" if "packet_utilisation" in st else "- |"))
     return "\n".join(lines)
 
 

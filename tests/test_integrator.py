@@ -214,6 +214,37 @@ def test_stats_aovs_count_the_kernel_work():
     assert np.all(ao[..., 5][hit] > prim[..., 5][hit])      # secondary rays add inner-node visits
 
 
+def test_packet_utilisation_aov_where_packets_trace():
+    """With stats, a render whose camera or secondary rays run packets gets the packet
+    utilisation channel: per pixel, packet_rays / (K * inner_nodes) of the packets that traced
+    its rays, checked against the counters of a direct trace of the same camera rays."""
+    from travlab.drjit_kernels.rays.morton import morton_pixel_order
+    from travlab.plugin import pipeline
+    from travlab.plugin.intersectors import TravlabIntersector
+    from travlab.plugin.primary_rays import camera_rays
+    scene = small_scene()
+    integ = load_integrator(rays="primary", stats=True, config="baseline", layout="cwbvh8", packet=8)
+    img = np.array(mi.render(scene, integrator=integ, spp=1))        # one camera ray a pixel: its centre
+    names = integ.channel_names()
+    assert names[-1] == integrator.PACKET_AOV and img.shape[-1] == len(names)
+    util = img[..., -1]
+    assert np.all(np.isfinite(util)) and np.all((util >= 0) & (util <= 1)) and util.max() > 0.5
+    data = pipeline.prepared_scene(scene)
+    inter = TravlabIntersector(data, integ.configs["primary"])
+    h, w = util.shape
+    order = morton_pixel_order(w, h).astype(np.int64)
+    c = inter.counters(inter.prepare(camera_rays(scene.sensors()[0], w, h, order.astype(np.uint32), (0.5, 0.5))),
+                       False)
+    expect = np.zeros(w * h)
+    expect[order] = np.array(c["packet_rays"]) / (8.0 * np.array(c["inner_nodes"]))
+    assert np.allclose(util.reshape(-1), expect, rtol=1e-6)
+    ao, integ = render(scene, rays="ao", samples=4, ao_radius=1.0, stats=True, config="baseline")
+    assert integrator.PACKET_AOV not in integ.channel_names() and ao.shape[-1] == len(integ.channel_names())
+    ao, integ = render(scene, rays="ao", samples=4, ao_radius=1.0, stats=True, config="baseline", packet=4)
+    assert integ.channel_names()[-1] == integrator.PACKET_AOV
+    assert np.all((ao[..., -1] >= 0) & (ao[..., -1] <= 1)) and ao[..., -1].max() > 0
+
+
 def test_empty_scene_renders_all_miss():
     scene = mi.load_dict({"type": "scene", "emitter": {"type": "constant"},
                           "sensor": {"type": "perspective",
@@ -285,6 +316,24 @@ def test_cli_render_errors(tmp_path, capsys):
     assert cli.main(["render", str(EXAMPLE), "--builder", "octree", "--png", str(tmp_path / "p.png")]) == 2
     assert "builder" in capsys.readouterr().out
     assert not (tmp_path / "p.png").exists()
+
+
+def test_cli_render_heatmap_of_packet_utilisation(tmp_path, capsys):
+    import json
+    heat, out = tmp_path / "u.png", tmp_path / "u.json"
+    assert cli.main(["render", str(EXAMPLE), "--res", "24x18", "--rays", "primary", "--config", "baseline",
+                     "--layout", "cwbvh8", "--packet", "8", "--heatmap", str(heat), "--heatmap-of", "utilisation",
+                     "--json", str(out)]) == 0
+    assert heat.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    doc = json.loads(out.read_text())
+    assert doc["heatmap"]["of"] == "utilisation" and 0 < doc["heatmap"]["mean_utilisation"] <= 1
+    capsys.readouterr()
+    bad = tmp_path / "bad.png"
+    assert cli.main(["render", str(EXAMPLE), "--res", "24x18", "--config", "baseline", "--heatmap", str(bad),
+                     "--heatmap-of", "utilisation"]) == 2
+    assert "packet" in capsys.readouterr().out and not bad.exists()
+    assert cli.main(["render", str(EXAMPLE), "--png", str(bad), "--heatmap-of", "utilisation"]) == 2
+    assert "--heatmap" in capsys.readouterr().out and not bad.exists()
 
 
 def test_cli_render_with_builder_and_layout(tmp_path):

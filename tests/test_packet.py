@@ -175,3 +175,7 @@ def test_bench_simd_efficiency_of_packets_groups_lanes_not_rays(tmp_path):
     packets, per_ray = (r["stats"] for r in json.loads(out.read_text())["runs"])
     assert 0.3 < packets["simd_efficiency_estimate"] < 0.99
     assert 0.3 < per_ray["simd_efficiency_estimate"] < 1.0
+    # The packet utilisation: the packets' own ratio of the sums (each ray carries its packet's counts).
+    assert packets["packet_utilisation"] == pytest.approx(
+        packets["packet_rays_per_ray"] / (16 * packets["inner_nodes_per_ray"]))
+    assert 0.05 < packets["packet_utilisation"] <= 1.0 and "packet_utilisation" not in per_ray
