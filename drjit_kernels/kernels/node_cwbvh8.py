@@ -219,14 +219,12 @@ def child_hits(node: WideNode, ray, octinv, hitT, cfg, stats: bool = False, acti
     hitmask = dr.zeros(UInt32, width)
     leafHits = dr.zeros(UInt32, width) if stats else None
     for c in range(WIDTH):
-        h, shift = c // 4, 8 * (c % 4)
-        byte = lambda words, a: Float((words[a][h] >> shift) & 0xFF)
-        tnear = [box_bits(slab(byte(node.near, a), a), cfg) for a in range(3)]
-        tfar = [slab(byte(node.far, a), a) for a in range(3)]
+        tnear = [box_bits(slab(Float(child_byte(node.near[a], c)), a), cfg) for a in range(3)]
+        tfar = [slab(Float(child_byte(node.far[a], c)), a) for a in range(3)]
         hit = interval_hit(tnear, tfar, lower, upper, cfg)
         if active is not None:
             hit &= active
-        m = (node.meta[h] >> shift) & 0xFF
+        m = child_byte(node.meta, c)
         inner, bits = group_bits(m, octinv, hit)
         hitmask |= bits
         if stats:
